@@ -1,0 +1,44 @@
+"""The ``recat-rl`` command.
+
+Each subcommand lives in its own module that exposes ``main(argv: list[str]) -> int`` (parsing
+its own typed config with ``tyro``); this file only dispatches, so adding a command is one line.
+
+Examples:
+    >>> main(["--help"])  # doctest: +ELLIPSIS
+    usage: recat-rl ...
+    0
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> ("module:function", one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "rules": ("recat_rl.ops.selfcheck:main", "run every memory update rule: chunked-vs-step agreement and timing"),
+}
+
+
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = ["usage: recat-rl <command> [options]   (recat-rl <command> --help for options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"recat-rl: unknown command {name!r}; expected one of {sorted(COMMANDS)}", file=sys.stderr)
+        return 2
+    module, func = COMMANDS[name][0].split(":")
+    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

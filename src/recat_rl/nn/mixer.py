@@ -1,0 +1,110 @@
+"""The contract every sequence mixer (memory update rule) implements.
+
+A mixer maps ``x [B, T, D] -> y [B, T, D]`` causally and carries a recurrent state:
+
+* ``forward(x, state=None, reset=None) -> (y, state)``: whole sequence, chunked parallel scan.
+  ``reset[b, t] = True`` starts a new episode at ``t``: the output from ``t`` on is exactly what
+  a fresh (zero) state started at ``t`` gives.
+* ``step(x [B, D], state) -> (y [B, D], state)``: one step.
+* ``init_state(batch_size) -> TensorDict``: the zero state, float32 unless asked otherwise.
+
+Subclasses declare ``state_shapes()`` (per-row shape and dtype of every state entry) and
+implement ``_forward`` / ``_step`` on checked inputs; this base class does all checking so that
+bad input fails the same way for every rule.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from recat_rl.ops._checks import check_reset, check_shape
+
+StateShapes = dict[str, tuple[tuple[int, ...], torch.dtype | None]]
+
+
+class Mixer(nn.Module):
+    """Base class of the memory mixers; see the module docstring for the contract."""
+
+    rule: str = "abstract"
+
+    def __init__(self, d_model: int) -> None:
+        super().__init__()
+        if d_model < 1:
+            raise ValueError(f"d_model: expected a positive int, got {d_model}")
+        self.d_model = d_model
+
+    # -- to implement -------------------------------------------------------------------
+    def state_shapes(self) -> StateShapes:
+        """Per-row shape of every state entry, and its dtype (``None``: the float state dtype)."""
+        raise NotImplementedError(f"{type(self).__name__} must define state_shapes()")
+
+    def _forward(
+        self, x: torch.Tensor, state: TensorDict, reset: torch.Tensor | None
+    ) -> tuple[torch.Tensor, TensorDict]:
+        raise NotImplementedError(f"{type(self).__name__} must define _forward()")
+
+    def _step(self, x: torch.Tensor, state: TensorDict) -> tuple[torch.Tensor, TensorDict]:
+        raise NotImplementedError(f"{type(self).__name__} must define _step()")
+
+    # -- public contract ----------------------------------------------------------------
+    def init_state(
+        self,
+        batch_size: int,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> TensorDict:
+        """The zero state for ``batch_size`` rows (float entries in ``dtype``, default float32)."""
+        if device is None:
+            device = next(self.parameters()).device
+        fdtype = torch.float32 if dtype is None else dtype
+        return TensorDict(
+            {
+                k: torch.zeros(batch_size, *shape, dtype=fdtype if dt is None else dt, device=device)
+                for k, (shape, dt) in self.state_shapes().items()
+            },
+            batch_size=[batch_size],
+            device=device,
+        )
+
+    def check_state(self, state: TensorDict, batch_size: int) -> None:
+        """Raise ``ValueError`` unless ``state`` has exactly this mixer's entries and shapes."""
+        if not isinstance(state, TensorDict):
+            raise ValueError(f"state: expected a TensorDict from {self.rule}.init_state, got {type(state)}")
+        expected = self.state_shapes()
+        got = set(state.keys())
+        if got != set(expected):
+            raise ValueError(
+                f"state: expected the entries {sorted(expected)} of a {self.rule} mixer, got {sorted(got)}"
+            )
+        for k, (shape, _) in expected.items():
+            check_shape(f"state[{k!r}]", state[k], (batch_size, *shape))
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        state: TensorDict | None = None,
+        reset: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, TensorDict]:
+        check_shape("x", x, (None, None, self.d_model), ("B", "T", "D"))
+        B, T, _ = x.shape
+        check_reset(reset, B, T)
+        if state is None:
+            state = self.init_state(B, device=x.device, dtype=self._state_dtype(x))
+        else:
+            self.check_state(state, B)
+        return self._forward(x, state, reset)
+
+    def step(self, x: torch.Tensor, state: TensorDict) -> tuple[torch.Tensor, TensorDict]:
+        check_shape("x", x, (None, self.d_model), ("B", "D"))
+        self.check_state(state, x.shape[0])
+        return self._step(x, state)
+
+    @staticmethod
+    def _state_dtype(x: torch.Tensor) -> torch.dtype:
+        """States accumulate in float32 unless the input is float64."""
+        return torch.float64 if x.dtype == torch.float64 else torch.float32
+
+    def extra_repr(self) -> str:
+        return f"rule={self.rule}, d_model={self.d_model}"

@@ -1,0 +1,53 @@
+"""Argument checks shared by the kernels: shape errors name the argument and the expected shape.
+
+Nothing is broadcast silently: every kernel checks its inputs with these before computing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+Dim = int | None  # None: any size
+
+
+def _fmt(shape: Sequence[Dim], names: Sequence[str] | None) -> str:
+    parts = []
+    for i, d in enumerate(shape):
+        label = names[i] if names is not None else "*"
+        parts.append(label if d is None else f"{label}={d}")
+    return "[" + ", ".join(parts) + "]"
+
+
+def check_shape(
+    name: str, t: torch.Tensor, shape: Sequence[Dim], names: Sequence[str] | None = None
+) -> None:
+    """Raise ``ValueError`` unless ``t`` has exactly ``len(shape)`` dims matching ``shape``."""
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{name}: expected a tensor of shape {_fmt(shape, names)}, got {type(t)}")
+    ok = t.dim() == len(shape) and all(d is None or d == s for d, s in zip(shape, t.shape))
+    if not ok:
+        raise ValueError(
+            f"{name}: expected shape {_fmt(shape, names)}, got {tuple(t.shape)}"
+        )
+
+
+def check_reset(reset: torch.Tensor | None, batch: int, time: int) -> None:
+    """``reset`` must be ``None`` or a bool tensor ``[B, T]``."""
+    if reset is None:
+        return
+    check_shape("reset", reset, (batch, time), ("B", "T"))
+    if reset.dtype != torch.bool:
+        raise ValueError(f"reset: expected dtype torch.bool, got {reset.dtype}")
+
+
+def segment_ids(reset: torch.Tensor | None, batch: int, time: int, device) -> torch.Tensor:
+    """Episode index of every step: ``seg[b, t]`` = number of resets in ``[0, t]``.
+
+    Steps ``s <= t`` belong to the same episode as ``t`` iff ``seg[b, s] == seg[b, t]``; the
+    initial state belongs to episode 0, so it reaches ``t`` iff ``seg[b, t] == 0``.
+    """
+    if reset is None:
+        return torch.zeros(batch, time, dtype=torch.long, device=device)
+    return reset.long().cumsum(dim=1)
