@@ -34,7 +34,9 @@ class ShortConv(nn.Module):
         nn.init.uniform_(self.weight, -(kernel_size**-0.5), kernel_size**-0.5)
 
     def init_state(self, batch_size: int, device=None, dtype=torch.float32) -> torch.Tensor:
-        return torch.zeros(batch_size, self.kernel_size - 1, self.channels, device=device, dtype=dtype)
+        return torch.zeros(
+            batch_size, self.kernel_size - 1, self.channels, device=device, dtype=dtype
+        )
 
     def forward(
         self, x: torch.Tensor, state: torch.Tensor, reset: torch.Tensor | None = None

@@ -28,6 +28,13 @@ class Mixer(nn.Module):
     """Base class of the memory mixers; see the module docstring for the contract."""
 
     rule: str = "abstract"
+    #: the int constructor option that scales the parameter count (used by ``match_width``)
+    width_option: str = "d_inner"
+
+    @classmethod
+    def width_values(cls, d_model: int, options: dict) -> list[int]:
+        """Candidate values of :attr:`width_option` for parameter matching."""
+        return list(range(1, 4 * d_model + 1))
 
     def __init__(self, d_model: int) -> None:
         super().__init__()
@@ -61,7 +68,9 @@ class Mixer(nn.Module):
         fdtype = torch.float32 if dtype is None else dtype
         return TensorDict(
             {
-                k: torch.zeros(batch_size, *shape, dtype=fdtype if dt is None else dt, device=device)
+                k: torch.zeros(
+                    batch_size, *shape, dtype=fdtype if dt is None else dt, device=device
+                )
                 for k, (shape, dt) in self.state_shapes().items()
             },
             batch_size=[batch_size],
@@ -71,7 +80,9 @@ class Mixer(nn.Module):
     def check_state(self, state: TensorDict, batch_size: int) -> None:
         """Raise ``ValueError`` unless ``state`` has exactly this mixer's entries and shapes."""
         if not isinstance(state, TensorDict):
-            raise ValueError(f"state: expected a TensorDict from {self.rule}.init_state, got {type(state)}")
+            raise ValueError(
+                f"state: expected a TensorDict from {self.rule}.init_state, got {type(state)}"
+            )
         expected = self.state_shapes()
         got = set(state.keys())
         if got != set(expected):

@@ -26,11 +26,11 @@ def check_shape(
     """Raise ``ValueError`` unless ``t`` has exactly ``len(shape)`` dims matching ``shape``."""
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name}: expected a tensor of shape {_fmt(shape, names)}, got {type(t)}")
-    ok = t.dim() == len(shape) and all(d is None or d == s for d, s in zip(shape, t.shape))
+    ok = t.dim() == len(shape) and all(
+        d is None or d == s for d, s in zip(shape, t.shape, strict=False)
+    )
     if not ok:
-        raise ValueError(
-            f"{name}: expected shape {_fmt(shape, names)}, got {tuple(t.shape)}"
-        )
+        raise ValueError(f"{name}: expected shape {_fmt(shape, names)}, got {tuple(t.shape)}")
 
 
 def check_reset(reset: torch.Tensor | None, batch: int, time: int) -> None:
