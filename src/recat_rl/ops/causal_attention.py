@@ -1,0 +1,269 @@
+"""Causal softmax attention over a bounded KV cache, as a chunked form and a single step.
+
+Cache (:class:`KVCache`): ``k``, ``v`` ``[B, L, H, Dh]`` with ``L = max_context``, ``length``
+int64 ``[B]`` (valid entries, ``0 <= length <= L``) and ``pos`` int64 ``[B]`` (steps seen since
+the episode start; the position used by the rotary embedding). Packing: slots
+``0 .. length-1`` hold the keys/values of the last ``length`` steps, oldest first; slots from
+``length`` on are ignored. Keys are stored already rotated.
+
+Full-cache rule (sliding window): when the cache is full the oldest entry is dropped, so step
+``t`` attends to the last ``L`` steps of its episode, itself included,
+
+    o_t = sum_{s in W_t} softmax_s(scale * q_t . k_s) v_s,   W_t = {s : t - L < s <= t, same episode}
+
+Attention over the whole episode is the special case ``L >=`` episode length.
+
+Resets: ``reset[b, t] = True`` starts a new episode at ``t``: from ``t`` on the cache and the
+steps before ``t`` are invisible (a block-causal mask) and the position restarts at 0. The step
+form takes no reset: the caller zeroes the cache of a row that starts a new episode
+(:func:`empty_cache`), which is what the chunked form does at a reset.
+
+Rotary embedding (``rope_base`` given): ``q`` and ``k`` of step ``t`` are rotated by the angle
+``p_t * base^(-2i/Dh)`` on channel pairs ``(i, i + Dh/2)``, ``p_t`` the position in the episode,
+before ``k`` is written into the cache; scores then depend only on ``p_t - p_s``.
+
+Examples:
+    >>> import torch
+    >>> B, T, H, Dh, L = 2, 5, 2, 4, 3
+    >>> q, k, v = (torch.randn(B, T, H, Dh) for _ in range(3))
+    >>> o, cache = causal_attention_chunked(q, k, v, empty_cache(B, L, H, Dh), rope_base=1e4)
+    >>> o.shape, cache.length.tolist(), cache.pos.tolist()
+    (torch.Size([2, 5, 2, 4]), [3, 3], [5, 5])
+    >>> c, outs = empty_cache(B, L, H, Dh), []
+    >>> for t in range(T):
+    ...     o_t, c = causal_attention_step(q[:, t], k[:, t], v[:, t], c, rope_base=1e4)
+    ...     outs.append(o_t)
+    >>> torch.allclose(torch.stack(outs, 1), o, atol=1e-5), torch.allclose(c.k, cache.k)
+    (True, True)
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from recat_rl.ops._checks import check_reset, check_shape
+
+
+class KVCache(NamedTuple):
+    """Bounded KV cache; see the module docstring for the packing and the full-cache rule."""
+
+    k: torch.Tensor  # [B, L, H, Dh]
+    v: torch.Tensor  # [B, L, H, Dh]
+    length: torch.Tensor  # [B] int64, valid entries
+    pos: torch.Tensor  # [B] int64, steps since the episode start
+
+
+def empty_cache(
+    batch_size: int,
+    max_context: int,
+    num_heads: int,
+    head_dim: int,
+    *,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> KVCache:
+    """The cache of a fresh episode: zero buffers ``[B, L, H, Dh]``, ``length = pos = 0``."""
+    if max_context < 1:
+        raise ValueError(f"max_context: expected >= 1, got {max_context}")
+    shape = (batch_size, max_context, num_heads, head_dim)
+    zeros = torch.zeros(batch_size, dtype=torch.long, device=device)
+    return KVCache(
+        torch.zeros(shape, dtype=dtype, device=device),
+        torch.zeros(shape, dtype=dtype, device=device),
+        zeros,
+        zeros.clone(),
+    )
+
+
+def rotary(x: torch.Tensor, pos: torch.Tensor, base: float) -> torch.Tensor:
+    """Rotate ``x [..., H, Dh]`` by position ``pos [...]`` (int): pairs ``(i, i + Dh/2)`` turn
+    by ``pos * base^(-2i/Dh)``. Norms are kept and ``rotary(q, p) . rotary(k, s)`` depends on
+    ``p - s`` only.
+
+    Examples:
+        >>> x = torch.randn(3, 2, 4)
+        >>> torch.allclose(rotary(x, torch.zeros(3, dtype=torch.long), 1e4), x)
+        True
+    """
+    half = x.shape[-1] // 2
+    inv_freq = base ** (-torch.arange(half, dtype=torch.float64, device=x.device) / half)
+    angle = pos.to(torch.float64).unsqueeze(-1) * inv_freq  # [..., Dh/2]
+    cos = angle.cos().to(x.dtype).unsqueeze(-2)  # broadcast over heads
+    sin = angle.sin().to(x.dtype).unsqueeze(-2)
+    x1, x2 = x[..., :half], x[..., half:]
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+def _check(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    cache: KVCache,
+    names: tuple[str, ...],
+    rope_base: float | None,
+) -> None:
+    check_shape("q", q, (None,) * len(names), names)
+    for name, t in (("k", k), ("v", v)):
+        check_shape(name, t, tuple(q.shape), names)
+    if not (q.is_floating_point() and q.dtype == k.dtype == v.dtype):
+        raise ValueError(
+            f"q, k, v: expected one floating dtype, got {q.dtype}, {k.dtype}, {v.dtype}"
+        )
+    if rope_base is not None and q.shape[-1] % 2:
+        raise ValueError(f"q: the rotary embedding needs an even head dim Dh, got {q.shape[-1]}")
+    if not isinstance(cache, KVCache):
+        raise ValueError(f"cache: expected a KVCache (see empty_cache), got {type(cache)}")
+    B, H, Dh = q.shape[0], q.shape[-2], q.shape[-1]
+    cache_names = ("B", "L", "H", "Dh")
+    check_shape("cache.k", cache.k, (B, None, H, Dh), cache_names)
+    L = cache.k.shape[1]
+    if L < 1:
+        raise ValueError(f"cache.k: expected max_context L >= 1, got shape {tuple(cache.k.shape)}")
+    check_shape("cache.v", cache.v, (B, L, H, Dh), cache_names)
+    if not (cache.k.is_floating_point() and cache.k.dtype == cache.v.dtype):
+        raise ValueError(
+            f"cache.k, cache.v: expected one floating dtype, got {cache.k.dtype}, {cache.v.dtype}"
+        )
+    for name, t in (("cache.length", cache.length), ("cache.pos", cache.pos)):
+        check_shape(name, t, (B,), ("B",))
+        if t.dtype != torch.long:
+            raise ValueError(f"{name}: expected dtype torch.int64, got {t.dtype}")
+
+
+def causal_attention_chunked(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    cache: KVCache,
+    *,
+    reset: torch.Tensor | None = None,
+    scale: float | None = None,
+    rope_base: float | None = None,
+    block_size: int = 256,
+) -> tuple[torch.Tensor, KVCache]:
+    """Attend ``q, k, v [B, T, H, Dh]`` causally over the cache and the sequence.
+
+    Equals a loop of :func:`causal_attention_step` (zeroing the cache at each reset), also once
+    the cache is full and for ``T > L``: each query sees the cache entries and sequence steps of
+    its own episode among its last ``L`` steps. Queries run in blocks of ``block_size``, each over
+    the keys it can reach, so memory is ``O(block_size * (L + block_size))``, not ``O(T^2)``.
+    Returns ``o [B, T, H, Dh]`` and the cache after the sequence: the last
+    ``min(L, steps in the current episode)`` entries, packed as the step form packs them.
+    ``scale`` defaults to ``Dh ** -0.5``; see the module docstring for ``reset`` and ``rope_base``.
+    """
+    _check(q, k, v, cache, ("B", "T", "H", "Dh"), rope_base)
+    B, T = q.shape[:2]
+    check_reset(reset, B, T)
+    if block_size < 1:
+        raise ValueError(f"block_size: expected >= 1, got {block_size}")
+    L, dev = cache.k.shape[1], q.device
+    t_idx = torch.arange(T, device=dev)
+    if reset is None:
+        start = torch.full((B, T), -1, dtype=torch.long, device=dev)
+    else:  # index of the last reset at or before t (-1: none), i.e. the episode of step t
+        start = torch.where(reset, t_idx, -1).cummax(dim=1).values
+    fresh = start < 0  # step t is still in the cache's episode
+    pos = torch.where(fresh, cache.pos.unsqueeze(1) + t_idx, t_idx - start)
+    if rope_base is not None:
+        q, k = rotary(q, pos, rope_base), rotary(k, pos, rope_base)
+
+    length = cache.length.unsqueeze(1)  # [B, 1]
+    slot = torch.arange(L, device=dev)
+    ck, cv = cache.k.to(q.dtype), cache.v.to(q.dtype)
+    outs = []
+    for t0 in range(0, T, block_size):
+        t1 = min(T, t0 + block_size)
+        s0 = max(0, t0 - L + 1)  # earliest sequence step any query of the block can see
+        tq, ts = t_idx[t0:t1], t_idx[s0:t1]
+        seq_mask = (
+            (ts <= tq[:, None])
+            & (tq[:, None] - ts < L)
+            & (start[:, s0:t1].unsqueeze(1) == start[:, t0:t1].unsqueeze(2))
+        )  # [B, Q, S]
+        keys, values = k[:, s0:t1], v[:, s0:t1]
+        if t0 + 1 < L:  # a cache entry is visible only from t <= L - 2
+            # entry j is (length - j) steps before step 0, so (t + length - j) steps before t
+            cache_mask = (
+                fresh[:, t0:t1, None]
+                & (slot < length).unsqueeze(1)
+                & (tq[:, None] + length.unsqueeze(2) - slot < L)
+            )  # [B, Q, L]
+            seq_mask = torch.cat([cache_mask, seq_mask], dim=2)
+            keys, values = torch.cat([ck, keys], dim=1), torch.cat([cv, values], dim=1)
+        o = F.scaled_dot_product_attention(
+            q[:, t0:t1].transpose(1, 2),
+            keys.transpose(1, 2),
+            values.transpose(1, 2),
+            attn_mask=seq_mask.unsqueeze(1),
+            scale=scale,
+        )
+        outs.append(o.transpose(1, 2))
+    return torch.cat(outs, dim=1), _pack_chunk(cache, k, v, start[:, -1])
+
+
+def _pack_chunk(cache: KVCache, k: torch.Tensor, v: torch.Tensor, last: torch.Tensor) -> KVCache:
+    """The cache after ``k, v [B, T, ...]``; ``last [B]``: the row's last reset index or -1."""
+    B, T = k.shape[:2]
+    L = cache.k.shape[1]
+    restarted = last >= 0
+    len0 = torch.where(restarted, 0, cache.length)  # cache entries still in the episode
+    first = last.clamp(min=0)  # first sequence step of the current episode
+    total = len0 + T - first  # entries of the current episode
+    new_len = total.clamp(max=L)
+    slot = torch.arange(L, device=k.device)
+    idx = (total - new_len).unsqueeze(1) + slot  # [B, L]: index among the episode's entries
+    src = torch.where(
+        idx < len0.unsqueeze(1), idx, L + first.unsqueeze(1) + idx - len0.unsqueeze(1)
+    )
+    used = slot < new_len.unsqueeze(1)
+    src = torch.where(used, src, slot)  # unused slots keep the old buffer, zeroed at a reset
+    keep = (used | ~restarted.unsqueeze(1))[..., None, None]
+    index = src[..., None, None].expand(B, L, *k.shape[2:])
+
+    def pack(buf: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+        gathered = torch.cat([buf, new.to(buf.dtype)], dim=1).gather(1, index)
+        return torch.where(keep, gathered, 0.0)
+
+    pos = torch.where(restarted, T - last, cache.pos + T)
+    return KVCache(pack(cache.k, k), pack(cache.v, v), new_len, pos)
+
+
+def causal_attention_step(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    cache: KVCache,
+    *,
+    scale: float | None = None,
+    rope_base: float | None = None,
+) -> tuple[torch.Tensor, KVCache]:
+    """One step ``q, k, v [B, H, Dh]``: rotate by ``cache.pos`` (if ``rope_base``), append
+    ``k, v`` to the cache (dropping the oldest entry when it is full), attend over it.
+
+    The input cache is not modified: the new one is a copy (``O(L)`` per step). Returns
+    ``(o [B, H, Dh], new cache)``.
+    """
+    _check(q, k, v, cache, ("B", "H", "Dh"), rope_base)
+    B, H, Dh = q.shape
+    L = cache.k.shape[1]
+    if rope_base is not None:
+        q, k = rotary(q, cache.pos, rope_base), rotary(k, cache.pos, rope_base)
+    length = cache.length.unsqueeze(1)
+    slot = torch.arange(L, device=q.device)
+    # full: shift left by one and write at L-1; else write at slot `length`
+    src = torch.where(length >= L, slot + 1, torch.where(slot == length, L, slot))
+    index = src[..., None, None].expand(B, L, H, Dh)
+    new_k = torch.cat([cache.k, k.unsqueeze(1).to(cache.k.dtype)], dim=1).gather(1, index)
+    new_v = torch.cat([cache.v, v.unsqueeze(1).to(cache.v.dtype)], dim=1).gather(1, index)
+    new_len = (cache.length + 1).clamp(max=L)
+    o = F.scaled_dot_product_attention(
+        q.unsqueeze(2),  # [B, H, 1, Dh]
+        new_k.to(q.dtype).transpose(1, 2),
+        new_v.to(q.dtype).transpose(1, 2),
+        attn_mask=(slot < new_len.unsqueeze(1))[:, None, None, :],
+        scale=scale,
+    )
+    return o.squeeze(2), KVCache(new_k, new_v, new_len, cache.pos + 1)
