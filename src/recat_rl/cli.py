@@ -16,13 +16,20 @@ import sys
 
 # name -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "rules": ("recat_rl.ops.selfcheck:main", "run every memory update rule: chunked-vs-step agreement and timing"),
+    "rules": (
+        "recat_rl.nn.selfcheck:main",
+        "run every memory update rule: chunked-vs-step agreement and timing",
+    ),
 }
 
 
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
-    lines = ["usage: recat-rl <command> [options]   (recat-rl <command> --help for options)", "", "commands:"]
+    lines = [
+        "usage: recat-rl <command> [options]   (recat-rl <command> --help for options)",
+        "",
+        "commands:",
+    ]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -34,7 +41,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"recat-rl: unknown command {name!r}; expected one of {sorted(COMMANDS)}", file=sys.stderr)
+        print(
+            f"recat-rl: unknown command {name!r}; expected one of {sorted(COMMANDS)}",
+            file=sys.stderr,
+        )
         return 2
     module, func = COMMANDS[name][0].split(":")
     return int(getattr(importlib.import_module(module), func)(rest) or 0)

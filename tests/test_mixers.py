@@ -1,0 +1,137 @@
+"""The mixer contract of ``recat_rl.nn.mixer.Mixer``, checked on every rule via ``build_mixer``."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import rel_rms
+from tensordict import TensorDict
+
+from recat_rl.nn import MIXERS, build_mixer, count_parameters
+
+D = 32
+SMALL = {
+    "mamba2": dict(d_state=16, head_dim=16),
+    "mamba3": dict(d_state=16, head_dim=16),
+    "gated_deltanet": dict(num_heads=2),
+    "gated_deltanet2": dict(num_heads=2),
+    "attention": dict(num_heads=2, max_context=128),
+}
+RULES = sorted(MIXERS)
+
+
+def make(rule, dtype=torch.float32):
+    return build_mixer(rule, D, **SMALL[rule]).to(dtype)
+
+
+def zero_rows(state: TensorDict, rows: torch.Tensor) -> TensorDict:
+    return state.apply(lambda s: torch.where(rows.view(-1, *[1] * (s.dim() - 1)), 0, s))
+
+
+def step_loop(mixer, x, state, reset):
+    ys = []
+    for t in range(x.shape[1]):
+        if reset is not None:
+            state = zero_rows(state, reset[:, t])
+        y, state = mixer.step(x[:, t], state)
+        ys.append(y)
+    return torch.stack(ys, 1), state
+
+
+def test_every_rule_is_registered_and_builds():
+    assert set(SMALL) == set(MIXERS)
+    for rule in RULES:
+        assert make(rule).rule == rule
+
+
+@pytest.mark.parametrize("rule", RULES)
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 2e-3)])
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("with_reset", [False, True])
+def test_forward_equals_step_loop(rule, dtype, tol, batch, with_reset):
+    mixer = make(rule, dtype)
+    with torch.no_grad():
+        _, s0 = mixer(torch.randn(batch, 9, D, dtype=dtype))  # a non-trivial initial state
+        for T in (1, 7, 63, 64, 65, 300):
+            x = torch.randn(batch, T, D, dtype=dtype)
+            reset = (torch.rand(batch, T) < 0.05) if with_reset else None
+            y, s = mixer(x, s0, reset)
+            y_loop, s_loop = step_loop(mixer, x, s0, reset)
+            assert rel_rms(y, y_loop) <= tol, (rule, T)
+            for key in s_loop.keys():
+                assert rel_rms(s[key].double(), s_loop[key].double()) <= tol, (rule, T, key)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_reset_gives_a_fresh_start(rule):
+    mixer = make(rule, torch.float64)
+    B, T, t0 = 2, 40, 13
+    x = torch.randn(B, T, D, dtype=torch.float64)
+    reset = torch.zeros(B, T, dtype=torch.bool)
+    reset[:, t0] = True
+    with torch.no_grad():
+        _, s0 = mixer(torch.randn(B, 5, D, dtype=torch.float64))
+        y, _ = mixer(x, s0, reset)
+        y_fresh, _ = mixer(x[:, t0:])
+        y_noreset, _ = mixer(x, s0)
+    torch.testing.assert_close(y[:, t0:], y_fresh)
+    assert not torch.allclose(y_noreset[:, t0:], y_fresh)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_long_sequence_is_finite_and_trains(rule):
+    mixer = make(rule)
+    x = torch.randn(1, 4096, D, requires_grad=True)
+    y, state = mixer(x, reset=torch.rand(1, 4096) < 0.002)
+    y.square().mean().backward()
+    assert torch.isfinite(y).all()
+    assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
+    assert all(torch.isfinite(p.grad).all() for p in mixer.parameters() if p.grad is not None)
+    assert torch.isfinite(x.grad).all()
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_bad_input_raises_value_error_naming_it(rule):
+    mixer = make(rule)
+    state = mixer.init_state(2)
+    with pytest.raises(ValueError, match=r"x: expected shape \[B, T, D=32\]"):
+        mixer(torch.randn(2, 5))
+    with pytest.raises(ValueError, match=r"x: expected shape \[B, D=32\]"):
+        mixer.step(torch.randn(2, 5, D), state)
+    with pytest.raises(ValueError, match="x"):
+        mixer(torch.randn(2, 5, D + 1))
+    with pytest.raises(ValueError, match="reset: expected dtype torch.bool"):
+        mixer(torch.randn(2, 5, D), reset=torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="reset: expected shape"):
+        mixer(torch.randn(2, 5, D), reset=torch.zeros(2, 6, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"state\["):  # a state for another batch size
+        mixer.step(torch.randn(3, D), state)
+    other = next(r for r in RULES if set(make(r).state_shapes()) != set(mixer.state_shapes()))
+    with pytest.raises(ValueError, match="state: expected the entries"):
+        mixer(torch.randn(2, 5, D), make(other).init_state(2))
+    bigger = build_mixer(rule, 2 * D, **SMALL[rule]).init_state(2)
+    with pytest.raises(ValueError, match="state"):
+        mixer.step(torch.randn(2, D), bigger)
+
+
+def test_unknown_rule_lists_the_known_ones():
+    with pytest.raises(ValueError, match="mamba2"):
+        build_mixer("mamba9", D)
+
+
+@pytest.mark.parametrize("d_model", [64, 256])
+def test_param_budget_matches_within_5_percent(d_model):
+    """Any two rules at the same d_model can be matched in parameters (the paper's protocol)."""
+    ref = count_parameters(build_mixer("mamba2", d_model, d_state=64, head_dim=32))
+    for rule in RULES:
+        opts = {k: v for k, v in SMALL[rule].items() if k not in ("num_heads",)}
+        if rule in ("mamba2", "mamba3"):
+            opts = dict(d_state=64, head_dim=32)
+        m = build_mixer(rule, d_model, param_budget=ref, **opts)
+        assert abs(count_parameters(m) / ref - 1) <= 0.05, rule
+
+
+def test_state_accumulates_in_float32_for_low_precision_input():
+    mixer = make("mamba2").to(torch.bfloat16)
+    y, state = mixer(torch.randn(2, 10, D, dtype=torch.bfloat16))
+    assert y.dtype == torch.bfloat16 and state["ssm"].dtype == torch.float32

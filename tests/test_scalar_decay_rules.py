@@ -1,0 +1,166 @@
+"""Kernel-level tests of the scalar-decay rules: SSD (Mamba-2) and Mamba-3."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import rel_rms
+
+from recat_rl.ops.decay_scan import decay_scan_chunked, decay_scan_step
+from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
+from recat_rl.ops.ssd import ssd_chunked, ssd_step
+
+B, H, P, N = 3, 2, 4, 6
+
+
+def ssd_inputs(T, dtype, batch=B):
+    return dict(
+        x=torch.randn(batch, T, H, P, dtype=dtype),
+        dt=torch.rand(batch, T, H, dtype=dtype) * 0.5,
+        A=-torch.rand(H, dtype=dtype) - 0.1,
+        B=torch.randn(batch, T, H, N, dtype=dtype),
+        C=torch.randn(batch, T, H, N, dtype=dtype),
+        D=torch.randn(H, dtype=dtype),
+    )
+
+
+def mamba3_inputs(T, dtype, batch=B):
+    d = ssd_inputs(T, dtype, batch)
+    d["lam"] = torch.rand(batch, T, H, dtype=dtype)
+    d["theta"] = torch.randn(batch, T, H, N // 2, dtype=dtype)
+    return d
+
+
+def at(d, t):
+    """Slice the time axis of the per-step inputs (``A`` and ``D`` have none)."""
+    return {k: (v if k in ("A", "D") else v[:, t]) for k, v in d.items()}
+
+
+def zero_rows(state, rows):
+    if isinstance(state, torch.Tensor):
+        return torch.where(rows.view(-1, *[1] * (state.dim() - 1)), 0.0, state)
+    return type(state)(*(zero_rows(s, rows) for s in state))
+
+
+def run_ssd_loop(d, state, reset):
+    ys = []
+    for t in range(d["x"].shape[1]):
+        if reset is not None:
+            state = zero_rows(state, reset[:, t])
+        kw = at(d, t)
+        D = kw.pop("D")
+        y, state = ssd_step(**kw, state=state, D=D)
+        ys.append(y)
+    return torch.stack(ys, 1), state
+
+
+def run_mamba3_loop(d, state, reset):
+    ys = []
+    for t in range(d["x"].shape[1]):
+        if reset is not None:
+            state = zero_rows(state, reset[:, t])
+        kw = at(d, t)
+        D = kw.pop("D")
+        y, state = mamba3_step(**kw, state=state, D=D)
+        ys.append(y)
+    return torch.stack(ys, 1), state
+
+
+def random_mamba3_state(dtype, batch=B):
+    z = Mamba3State.zeros(batch, H, P, N, dtype=dtype)
+    return Mamba3State(*(torch.randn_like(t) for t in z))
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 2e-3)])
+@pytest.mark.parametrize("T", [1, 7, 63, 64, 65, 300])
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("with_reset", [False, True])
+def test_chunked_equals_step_loop(dtype, tol, T, batch, with_reset):
+    reset = (torch.rand(batch, T) < 0.05) if with_reset else None
+    d = ssd_inputs(T, dtype, batch)
+    s0 = torch.randn(batch, H, P, N, dtype=dtype)
+    y, h = ssd_chunked(**d, state=s0, reset=reset)
+    y_loop, h_loop = run_ssd_loop(d, s0, reset)
+    assert rel_rms(y, y_loop) <= tol and rel_rms(h, h_loop) <= tol
+
+    d = mamba3_inputs(T, dtype, batch)
+    s0 = random_mamba3_state(dtype, batch)
+    y, s = mamba3_chunked(**d, state=s0, reset=reset)
+    y_loop, s_loop = run_mamba3_loop(d, s0, reset)
+    assert rel_rms(y, y_loop) <= tol
+    for a, b in zip(s, s_loop, strict=True):
+        assert rel_rms(torch.cos(a), torch.cos(b)) <= tol  # angles agree modulo 2 pi
+
+
+@pytest.mark.parametrize("rule", ["ssd", "mamba3"])
+def test_reset_equals_fresh_start(rule):
+    T, t0 = 50, 17
+    reset = torch.zeros(B, T, dtype=torch.bool)
+    reset[:, t0] = True
+    if rule == "ssd":
+        d, s0, f = ssd_inputs(T, torch.float64), torch.randn(B, H, P, N, dtype=torch.float64), ssd_chunked
+    else:
+        d, s0, f = mamba3_inputs(T, torch.float64), random_mamba3_state(torch.float64), mamba3_chunked
+    y, _ = f(**d, state=s0, reset=reset)
+    tail = {k: (v if k in ("A", "D") else v[:, t0:]) for k, v in d.items()}
+    y_fresh, _ = f(**tail)
+    torch.testing.assert_close(y[:, t0:], y_fresh)
+    assert not torch.allclose(y[:, t0:], f(**d, state=s0)[0][:, t0:])  # the reset mattered
+
+
+def test_gradcheck_chunked_kernels():
+    T, b = 6, 2
+    reset = torch.zeros(b, T, dtype=torch.bool)
+    reset[1, 3] = True
+    d = {k: v.requires_grad_() for k, v in ssd_inputs(T, torch.float64, b).items()}
+    s0 = torch.randn(b, H, P, N, dtype=torch.float64, requires_grad=True)
+
+    def f_ssd(x, dt, A, B_, C, D, s):
+        return ssd_chunked(x, dt, A, B_, C, D=D, state=s, reset=reset, chunk_size=4)
+
+    assert torch.autograd.gradcheck(f_ssd, (*d.values(), s0))
+
+    d = {k: v.requires_grad_() for k, v in mamba3_inputs(T, torch.float64, b).items()}
+    s0 = tuple(t.requires_grad_() for t in random_mamba3_state(torch.float64, b))
+
+    def f_m3(x, dt, A, B_, C, D, lam, theta, *s):
+        y, st = mamba3_chunked(
+            x, dt, A, B_, C, lam, theta, D=D, state=Mamba3State(*s), reset=reset, chunk_size=4
+        )
+        return y, st.ssm
+
+    assert torch.autograd.gradcheck(f_m3, (*d.values(), *s0))
+
+
+def test_long_sequence_finite_with_gradients():
+    T = 4096
+    d = {k: v.requires_grad_() for k, v in ssd_inputs(T, torch.float32, 1).items()}
+    reset = torch.rand(1, T) < 0.01
+    y, h = ssd_chunked(**d, reset=reset)
+    y.square().mean().backward()
+    assert torch.isfinite(y).all() and torch.isfinite(h).all()
+    assert all(torch.isfinite(v.grad).all() for v in d.values())
+
+
+def test_bad_input_names_the_argument():
+    d = ssd_inputs(5, torch.float32)
+    with pytest.raises(ValueError, match="dt"):
+        ssd_chunked(**{**d, "dt": d["dt"][:, :4]})
+    with pytest.raises(ValueError, match="reset: expected dtype torch.bool"):
+        ssd_chunked(**d, reset=torch.zeros(B, 5))
+    with pytest.raises(ValueError, match=r"reset: expected shape \[B=3, T=5\]"):
+        ssd_chunked(**d, reset=torch.zeros(B, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="state"):
+        ssd_chunked(**d, state=torch.zeros(B, H, P, N + 1))
+    with pytest.raises(ValueError, match="x"):
+        ssd_chunked(**{**d, "x": d["x"][0]})
+    q = torch.randn(2, 5, H, N)
+    with pytest.raises(ValueError, match="log_a"):
+        decay_scan_chunked(q, q, torch.randn(2, 5, H, P), torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="state"):
+        decay_scan_step(q[:, 0], q[:, 0], torch.randn(2, H, P), torch.zeros(2, H), torch.zeros(2, H, P))
+    m = mamba3_inputs(5, torch.float32)
+    with pytest.raises(ValueError, match="theta"):
+        mamba3_chunked(**{**m, "theta": m["theta"][..., :1]})
+    with pytest.raises(ValueError, match="state: expected a Mamba3State"):
+        mamba3_chunked(**m, state=torch.zeros(B, H, P, N))
