@@ -15,8 +15,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-from _common import write_results
 
+from _common import write_results
 from recat_rl.nn import MIXERS, build_mixer, count_parameters
 from recat_rl.nn.selfcheck import DEFAULT_OPTIONS, median_time, step_loop
 
@@ -50,8 +50,8 @@ def main() -> None:
         step_us = {t: step_latency_us(mixer, t, 50) for t in (10, 1000, 4000)}
         for T in lengths:
             x = torch.randn(1, T, D_MODEL)
-            chunked = median_time(lambda x=x: mixer(x), repeats)
-            loop = median_time(lambda x=x: step_loop(mixer, x), max(1, repeats // 2))
+            chunked = median_time(lambda x=x, m=mixer: m(x), repeats)
+            loop = median_time(lambda x=x, m=mixer: step_loop(m, x), max(1, repeats // 2))
             rows.append(
                 dict(
                     rule=rule,
