@@ -21,10 +21,13 @@ decay ``Gam_t = sum_{s<=t} g_s`` (a ``K``-vector) and ``E_tj = exp(Gam_t - Gam_j
     S_C = (Diag(e^{Gam_C}) - Kd^T W) S_0 + Kd^T U0,   Kd_j = e^{Gam_C - Gam_j} * k_j
 
 with ``U0 = (I+A)^{-1} (w*V)`` and ``W = (I+A)^{-1} (e^Gam * b * K)``. As in Kimi Delta Attention
-the decay is per key channel, so ``A`` and ``P`` need the pairwise tensor ``E [C, C, K]``; each of
-its exponents is a difference ``Gam_t - Gam_j`` with ``t >= j``, never ``exp(-Gam)`` alone, so
-nothing overflows however strong the decay (memory: ``B*H*T*C*K`` numbers). Resets use the same
-episode masks as the gated delta rule, so sums and gradients stay finite.
+the decay is per key channel, so ``A`` and ``P`` are not plain matmuls: :func:`decayed_scores`
+forms them in row blocks of ``SUB_BLOCK`` steps, pairwise inside a diagonal block and as one
+matmul below it, split at the step ``r`` before the block:
+``Gam_t - Gam_j = (Gam_t - Gam_r) + (Gam_r - Gam_j)``. Every exponent is a difference
+``Gam_i - Gam_j`` with ``i >= j``, never ``exp(-Gam)`` alone, so nothing overflows however strong
+the decay (the decay must be ``<= 0``). Resets use the same episode masks as the gated delta rule,
+so sums and gradients stay finite.
 
 Examples:
     >>> import torch
@@ -60,6 +63,8 @@ from recat_rl.ops.gated_delta_rule import (
     to_chunks,
 )
 
+SUB_BLOCK = 8  # rows per block of decayed_scores
+
 
 def _check_args(q, k, v, log_decay, erase, write, state, lead: tuple[str, ...]) -> None:
     """Shapes ``[*lead, H, K]`` etc.; ``lead`` is ``("B", "T")`` (chunked) or ``("B",)`` (step)."""
@@ -74,6 +79,34 @@ def _check_args(q, k, v, log_decay, erase, write, state, lead: tuple[str, ...]) 
     check_shape("write", write, (*dims, H, V), (*lead, "H", "V"))
     if state is not None or n == 1:  # the step needs a state, the chunked form may start at 0
         check_shape("state", state, (dims[0], H, K, V), ("B", "H", "K", "V"))
+
+
+def decayed_scores(
+    x: torch.Tensor, k: torch.Tensor, G: torch.Tensor, pair: torch.Tensor, block: int = SUB_BLOCK
+) -> torch.Tensor:
+    """``out[..., t, j] = sum_c x_tc k_jc exp(G_tc - G_jc)`` where ``pair[..., t, j]`` (``j <= t``),
+    else 0; ``x [..., C, K]`` (extra leading dims broadcast), ``k, G [..., C, K]``.
+
+    Rows are taken in blocks of ``block`` steps. Inside a diagonal block the decays are formed
+    pairwise (``[block, block, K]``, exponents masked to ``j <= t``). Below it, with ``r`` the
+    last step before the row block, ``G_t - G_j = (G_t - G_r) + (G_r - G_j)`` with both parts
+    ``<= 0``, so the block is one matmul of decayed rows and columns without any overflow.
+    """
+    C = x.shape[-2]
+    rows = []
+    for i0 in range(0, C, block):
+        i1 = min(i0 + block, C)
+        xi, ki, Gi = x[..., i0:i1, :], k[..., i0:i1, :], G[..., i0:i1, :]
+        E = masked_exp(Gi.unsqueeze(-2) - Gi.unsqueeze(-3), pair[..., i0:i1, i0:i1, None])
+        diag = (xi.unsqueeze(-2) * ki.unsqueeze(-3) * E).sum(-1)
+        parts = [diag, diag.new_zeros(*diag.shape[:-1], C - i1)]
+        if i0:
+            r = G[..., i0 - 1 : i0, :]
+            left = xi * torch.exp(Gi - r)
+            right = k[..., :i0, :] * torch.exp(r - G[..., :i0, :])
+            parts.insert(0, (left @ right.transpose(-1, -2)) * pair[..., i0:i1, :i0])
+        rows.append(torch.cat(parts, dim=-1))
+    return torch.cat(rows, dim=-2)
 
 
 def gated_delta_rule2_chunked(
@@ -118,12 +151,11 @@ def gated_delta_rule2_chunked(
     m = EpisodeMasks(reset, B, T, chunk_size, q.device)
 
     G = g.cumsum(-2)  # [B, H, N, C, K]
-    E = masked_exp(G.unsqueeze(-2) - G.unsqueeze(-3), m.pair.unsqueeze(-1))  # [..., t, j, K]
-    A = torch.einsum("...tc,...jc,...tjc->...tj", b * k, k, E).tril(-1)
+    A, P = decayed_scores(torch.stack([b * k, q]), k, G, m.pair)
+    A = A.tril(-1)
     decay_in = masked_exp(G, m.from_start.unsqueeze(-1))
     U0, W = solve_unit_lower(A, torch.cat([w * v, decay_in * b * k], -1)).split([V, K], dim=-1)
 
-    P = torch.einsum("...tc,...jc,...tjc->...tj", q, k, E)
     QW = decay_in * q - P @ W
     Kd = masked_exp(G[..., -1:, :] - G, m.to_end.unsqueeze(-1)) * k
     through = masked_exp(G[..., -1, :], m.through.unsqueeze(-1))  # [B, H, N, K]
