@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import rel_rms
 from tensordict import TensorDict
 
+from conftest import rel_rms
 from recat_rl.nn import MIXERS, build_mixer, count_parameters
 
 D = 32
@@ -16,6 +16,8 @@ SMALL = {
     "gated_deltanet": dict(num_heads=2),
     "gated_deltanet2": dict(num_heads=2),
     "attention": dict(num_heads=2, max_context=128),
+    "lstm": dict(hidden_size=24),
+    "gru": dict(hidden_size=24),
 }
 RULES = sorted(MIXERS)
 
@@ -58,7 +60,7 @@ def test_forward_equals_step_loop(rule, dtype, tol, batch, with_reset):
             y, s = mixer(x, s0, reset)
             y_loop, s_loop = step_loop(mixer, x, s0, reset)
             assert rel_rms(y, y_loop) <= tol, (rule, T)
-            for key in s_loop.keys():
+            for key in s_loop.keys(include_nested=True, leaves_only=True):
                 assert rel_rms(s[key].double(), s_loop[key].double()) <= tol, (rule, T, key)
 
 
@@ -109,7 +111,8 @@ def test_bad_input_raises_value_error_naming_it(rule):
     other = next(r for r in RULES if set(make(r).state_shapes()) != set(mixer.state_shapes()))
     with pytest.raises(ValueError, match="state: expected the entries"):
         mixer(torch.randn(2, 5, D), make(other).init_state(2))
-    bigger = build_mixer(rule, 2 * D, **SMALL[rule]).init_state(2)
+    wider = {k: 2 * v if k == "hidden_size" else v for k, v in SMALL[rule].items()}
+    bigger = build_mixer(rule, 2 * D, **wider).init_state(2)
     with pytest.raises(ValueError, match="state"):
         mixer.step(torch.randn(2, D), bigger)
 
@@ -124,7 +127,7 @@ def test_param_budget_matches_within_5_percent(d_model):
     """Any two rules at the same d_model can be matched in parameters (the paper's protocol)."""
     ref = count_parameters(build_mixer("mamba2", d_model, d_state=64, head_dim=32))
     for rule in RULES:
-        opts = {k: v for k, v in SMALL[rule].items() if k not in ("num_heads",)}
+        opts = {k: v for k, v in SMALL[rule].items() if k not in ("num_heads", "hidden_size")}
         if rule in ("mamba2", "mamba3"):
             opts = dict(d_state=64, head_dim=32)
         m = build_mixer(rule, d_model, param_budget=ref, **opts)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import rel_rms
 
+from conftest import rel_rms
 from recat_rl.ops.decay_scan import decay_scan_chunked, decay_scan_step
 from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
 from recat_rl.ops.ssd import ssd_chunked, ssd_step

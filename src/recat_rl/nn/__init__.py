@@ -31,6 +31,8 @@ MIXERS: dict[str, str] = {
     "gated_deltanet": "recat_rl.nn.gated_deltanet:GatedDeltaNet",
     "gated_deltanet2": "recat_rl.nn.gated_deltanet2:GatedDeltaNet2",
     "attention": "recat_rl.nn.attention:CausalAttention",
+    "lstm": "recat_rl.nn.rnn:LSTMMixer",
+    "gru": "recat_rl.nn.rnn:GRUMixer",
 }
 
 
@@ -74,7 +76,7 @@ def match_width(rule: str, d_model: int, param_budget: int, **options) -> dict:
 
 def build_mixer(rule: str, d_model: int, *, param_budget: int | None = None, **options) -> Mixer:
     """Build the mixer for ``rule`` (``mamba2``, ``mamba3``, ``gated_deltanet``,
-    ``gated_deltanet2``, ``attention``); with ``param_budget``, at a matched parameter count."""
+    ``gated_deltanet2``, ``attention``, and ``lstm`` / ``gru`` for comparison); with ``param_budget``, at a matched parameter count."""
     if param_budget is not None:
         options = match_width(rule, d_model, param_budget, **options)
     return mixer_class(rule)(d_model, **options)

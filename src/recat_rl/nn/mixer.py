@@ -21,7 +21,12 @@ from torch import nn
 
 from recat_rl.ops._checks import check_reset, check_shape
 
-StateShapes = dict[str, tuple[tuple[int, ...], torch.dtype | None]]
+StateKey = str | tuple[str, ...]
+StateShapes = dict[StateKey, tuple[tuple[int, ...], torch.dtype | None]]
+
+
+def _as_tuple(key: StateKey) -> tuple[str, ...]:
+    return key if isinstance(key, tuple) else (key,)
 
 
 class Mixer(nn.Module):
@@ -83,14 +88,15 @@ class Mixer(nn.Module):
             raise ValueError(
                 f"state: expected a TensorDict from {self.rule}.init_state, got {type(state)}"
             )
-        expected = self.state_shapes()
-        got = set(state.keys())
+        expected = {_as_tuple(k): shape for k, (shape, _) in self.state_shapes().items()}
+        got = {_as_tuple(k) for k in state.keys(include_nested=True, leaves_only=True)}
         if got != set(expected):
             raise ValueError(
-                f"state: expected the entries {sorted(expected)} of a {self.rule} mixer, got {sorted(got)}"
+                f"state: expected the entries {sorted(expected)} of a {self.rule} mixer, "
+                f"got {sorted(got)}"
             )
-        for k, (shape, _) in expected.items():
-            check_shape(f"state[{k!r}]", state[k], (batch_size, *shape))
+        for k, shape in expected.items():
+            check_shape(f"state[{'/'.join(k)!r}]", state[k], (batch_size, *shape))
 
     def forward(
         self,
