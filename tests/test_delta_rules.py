@@ -142,7 +142,7 @@ def test_gdn2_with_tied_gates_equals_gdn(T):
 def test_kernel_low_precision_input_accumulates_in_float32(rule):
     chunked, _ = KERNELS[rule]
     args, state = inputs(rule, 2, 70, torch.float32)
-    o32, s32 = chunked(*args, state=state)
+    o32, _ = chunked(*args, state=state)
     o16, s16 = chunked(*(a.bfloat16() for a in args), state=state)
     assert o16.dtype == torch.bfloat16 and s16.dtype == torch.float32
     assert rel_rms(o16.float(), o32) < 5e-2
@@ -156,7 +156,7 @@ def _bad_kernel_inputs(rule):
         "v",
         *(["log_alpha", "beta"] if rule == "gdn" else ["log_decay", "erase", "write"]),
     ]
-    return dict(zip(names, args)), state
+    return dict(zip(names, args, strict=True)), state
 
 
 @pytest.mark.parametrize("rule", list(KERNELS))
@@ -229,8 +229,8 @@ def mixer_loop(mixer, x, state, reset):
     ys = []
     for t in range(x.shape[1]):
         if reset is not None:
-            r = reset[:, t]
-            state = state.apply(lambda s: s.masked_fill(r.view(-1, *[1] * (s.dim() - 1)), 0.0))
+            keep = (~reset[:, t]).to(x.dtype)
+            state = state.apply(lambda s, keep=keep: s * keep.view(-1, *[1] * (s.dim() - 1)))
         y, state = mixer.step(x[:, t], state)
         ys.append(y)
     return torch.stack(ys, 1), state
