@@ -2,9 +2,10 @@
 
 Cache (:class:`KVCache`): ``k``, ``v`` ``[B, L, H, Dh]`` with ``L = max_context``, ``length``
 int64 ``[B]`` (valid entries, ``0 <= length <= L``) and ``pos`` int64 ``[B]`` (steps seen since
-the episode start; the position used by the rotary embedding). Packing: slots
-``0 .. length-1`` hold the keys/values of the last ``length`` steps, oldest first; slots from
-``length`` on are ignored. Keys are stored already rotated.
+the episode start; the position used by the rotary embedding). Packing: a ring buffer, the
+step at episode position ``p`` is stored at slot ``p mod L``; slot ``i`` holds the entry written
+``age_i = (pos - 1 - i) mod L`` steps ago, valid iff ``age_i < length``. A step writes one slot
+and moves nothing. Keys are stored already rotated.
 
 Full-cache rule (sliding window): when the cache is full the oldest entry is dropped, so step
 ``t`` attends to the last ``L`` steps of its episode, itself included,
@@ -88,12 +89,21 @@ def rotary(x: torch.Tensor, pos: torch.Tensor, base: float) -> torch.Tensor:
         >>> torch.allclose(rotary(x, torch.zeros(3, dtype=torch.long), 1e4), x)
         True
     """
-    half = x.shape[-1] // 2
-    inv_freq = base ** (-torch.arange(half, dtype=torch.float64, device=x.device) / half)
-    angle = pos.to(torch.float64).unsqueeze(-1) * inv_freq  # [..., Dh/2]
-    cos = angle.cos().to(x.dtype).unsqueeze(-2)  # broadcast over heads
-    sin = angle.sin().to(x.dtype).unsqueeze(-2)
-    x1, x2 = x[..., :half], x[..., half:]
+    return _rotate(x, *_rotation(pos, x.shape[-1], base, x.dtype))
+
+
+def _rotation(
+    pos: torch.Tensor, dim: int, base: float, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``cos, sin [..., 1, Dh/2]`` of the rotary angles (computed in float64)."""
+    half = dim // 2
+    inv_freq = base ** (-torch.arange(half, dtype=torch.float64, device=pos.device) / half)
+    angle = (pos.to(torch.float64).unsqueeze(-1) * inv_freq).unsqueeze(-2)
+    return angle.cos().to(dtype), angle.sin().to(dtype)
+
+
+def _rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    x1, x2 = x.chunk(2, dim=-1)
     return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
 
 
@@ -155,7 +165,7 @@ def causal_attention_chunked(
     ``scale`` defaults to ``Dh ** -0.5``; see the module docstring for ``reset`` and ``rope_base``.
     """
     _check(q, k, v, cache, ("B", "T", "H", "Dh"), rope_base)
-    B, T = q.shape[:2]
+    B, T, _, Dh = q.shape
     check_reset(reset, B, T)
     if block_size < 1:
         raise ValueError(f"block_size: expected >= 1, got {block_size}")
@@ -168,10 +178,11 @@ def causal_attention_chunked(
     fresh = start < 0  # step t is still in the cache's episode
     pos = torch.where(fresh, cache.pos.unsqueeze(1) + t_idx, t_idx - start)
     if rope_base is not None:
-        q, k = rotary(q, pos, rope_base), rotary(k, pos, rope_base)
+        cos, sin = _rotation(pos, Dh, rope_base, q.dtype)
+        q, k = _rotate(q, cos, sin), _rotate(k, cos, sin)
 
     length = cache.length.unsqueeze(1)  # [B, 1]
-    slot = torch.arange(L, device=dev)
+    age = _age(cache.pos, L)  # [B, L]: slot i was written age + 1 steps before step 0
     ck, cv = cache.k.to(q.dtype), cache.v.to(q.dtype)
     outs = []
     for t0 in range(0, T, block_size):
@@ -185,11 +196,10 @@ def causal_attention_chunked(
         )  # [B, Q, S]
         keys, values = k[:, s0:t1], v[:, s0:t1]
         if t0 + 1 < L:  # a cache entry is visible only from t <= L - 2
-            # entry j is (length - j) steps before step 0, so (t + length - j) steps before t
             cache_mask = (
                 fresh[:, t0:t1, None]
-                & (slot < length).unsqueeze(1)
-                & (tq[:, None] + length.unsqueeze(2) - slot < L)
+                & (age < length).unsqueeze(1)
+                & (tq[:, None] + age.unsqueeze(1) + 1 < L)
             )  # [B, Q, L]
             seq_mask = torch.cat([cache_mask, seq_mask], dim=2)
             keys, values = torch.cat([ck, keys], dim=1), torch.cat([cv, values], dim=1)
@@ -204,31 +214,32 @@ def causal_attention_chunked(
     return torch.cat(outs, dim=1), _pack_chunk(cache, k, v, start[:, -1])
 
 
+def _age(pos: torch.Tensor, L: int) -> torch.Tensor:
+    """``[B, L]``: how many steps before position ``pos`` each ring slot was written, minus 1."""
+    return (pos.unsqueeze(1) - 1 - torch.arange(L, device=pos.device)).remainder(L)
+
+
 def _pack_chunk(cache: KVCache, k: torch.Tensor, v: torch.Tensor, last: torch.Tensor) -> KVCache:
-    """The cache after ``k, v [B, T, ...]``; ``last [B]``: the row's last reset index or -1."""
-    B, T = k.shape[:2]
-    L = cache.k.shape[1]
+    """The cache after ``k, v [B, T, ...]``; ``last [B]``: the row's last reset index or -1.
+
+    Slot ``i`` takes the sequence step ``T - 1 - age_i`` if that step is in the current episode
+    and among the last ``L``; else it keeps its old entry (zero after a reset).
+    """
+    T, L = k.shape[1], cache.k.shape[1]
     restarted = last >= 0
-    len0 = torch.where(restarted, 0, cache.length)  # cache entries still in the episode
-    first = last.clamp(min=0)  # first sequence step of the current episode
-    total = len0 + T - first  # entries of the current episode
-    new_len = total.clamp(max=L)
-    slot = torch.arange(L, device=k.device)
-    idx = (total - new_len).unsqueeze(1) + slot  # [B, L]: index among the episode's entries
-    src = torch.where(
-        idx < len0.unsqueeze(1), idx, L + first.unsqueeze(1) + idx - len0.unsqueeze(1)
-    )
-    used = slot < new_len.unsqueeze(1)
-    src = torch.where(used, src, slot)  # unused slots keep the old buffer, zeroed at a reset
-    keep = (used | ~restarted.unsqueeze(1))[..., None, None]
-    index = src[..., None, None].expand(B, L, *k.shape[2:])
+    pos = torch.where(restarted, T - last, cache.pos + T)
+    length = torch.where(restarted, pos, cache.length + T).clamp(max=L)
+    age = _age(pos, L)
+    from_seq = age < torch.minimum(T - last.clamp(min=0), length).unsqueeze(1)  # [B, L]
+    index = (T - 1 - age).clamp(min=0)[..., None, None].expand(-1, -1, *k.shape[2:])
+    keep = ~restarted[:, None, None, None]
+    from_seq = from_seq[..., None, None]
 
     def pack(buf: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
-        gathered = torch.cat([buf, new.to(buf.dtype)], dim=1).gather(1, index)
-        return torch.where(keep, gathered, 0.0)
+        old = torch.where(keep, buf, 0.0)
+        return torch.where(from_seq, new.to(buf.dtype).gather(1, index), old)
 
-    pos = torch.where(restarted, T - last, cache.pos + T)
-    return KVCache(pack(cache.k, k), pack(cache.v, v), new_len, pos)
+    return KVCache(pack(cache.k, k), pack(cache.v, v), length, pos)
 
 
 def causal_attention_step(
@@ -240,30 +251,28 @@ def causal_attention_step(
     scale: float | None = None,
     rope_base: float | None = None,
 ) -> tuple[torch.Tensor, KVCache]:
-    """One step ``q, k, v [B, H, Dh]``: rotate by ``cache.pos`` (if ``rope_base``), append
-    ``k, v`` to the cache (dropping the oldest entry when it is full), attend over it.
+    """One step ``q, k, v [B, H, Dh]``: rotate by ``cache.pos`` (if ``rope_base``), write
+    ``k, v`` at slot ``pos mod L`` (over the oldest entry when the cache is full), attend over
+    the valid entries.
 
     The input cache is not modified: the new one is a copy (``O(L)`` per step). Returns
     ``(o [B, H, Dh], new cache)``.
     """
     _check(q, k, v, cache, ("B", "H", "Dh"), rope_base)
-    B, H, Dh = q.shape
-    L = cache.k.shape[1]
+    Dh, L = q.shape[-1], cache.k.shape[1]
     if rope_base is not None:
-        q, k = rotary(q, cache.pos, rope_base), rotary(k, cache.pos, rope_base)
-    length = cache.length.unsqueeze(1)
-    slot = torch.arange(L, device=q.device)
-    # full: shift left by one and write at L-1; else write at slot `length`
-    src = torch.where(length >= L, slot + 1, torch.where(slot == length, L, slot))
-    index = src[..., None, None].expand(B, L, H, Dh)
-    new_k = torch.cat([cache.k, k.unsqueeze(1).to(cache.k.dtype)], dim=1).gather(1, index)
-    new_v = torch.cat([cache.v, v.unsqueeze(1).to(cache.v.dtype)], dim=1).gather(1, index)
-    new_len = (cache.length + 1).clamp(max=L)
+        cos, sin = _rotation(cache.pos, Dh, rope_base, q.dtype)
+        q, k = _rotate(q, cos, sin), _rotate(k, cos, sin)
+    pos, length = cache.pos + 1, (cache.length + 1).clamp(max=L)
+    age = _age(pos, L)  # 0 at the slot written now
+    write = (age == 0)[..., None, None]
+    new_k = torch.where(write, k.unsqueeze(1).to(cache.k.dtype), cache.k)
+    new_v = torch.where(write, v.unsqueeze(1).to(cache.v.dtype), cache.v)
     o = F.scaled_dot_product_attention(
         q.unsqueeze(2),  # [B, H, 1, Dh]
         new_k.to(q.dtype).transpose(1, 2),
         new_v.to(q.dtype).transpose(1, 2),
-        attn_mask=(slot < new_len.unsqueeze(1))[:, None, None, :],
+        attn_mask=(age < length.unsqueeze(1))[:, None, None, :],
         scale=scale,
     )
-    return o.squeeze(2), KVCache(new_k, new_v, new_len, cache.pos + 1)
+    return o.squeeze(2), KVCache(new_k, new_v, length, pos)
