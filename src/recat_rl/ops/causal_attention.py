@@ -184,6 +184,7 @@ def causal_attention_chunked(
     length = cache.length.unsqueeze(1)  # [B, 1]
     age = _age(cache.pos, L)  # [B, L]: slot i was written age + 1 steps before step 0
     ck, cv = cache.k.to(q.dtype), cache.v.to(q.dtype)
+    cache_used = bool(cache.length.any())  # skip an empty cache (a sequence from episode start)
     outs = []
     for t0 in range(0, T, block_size):
         t1 = min(T, t0 + block_size)
@@ -195,7 +196,7 @@ def causal_attention_chunked(
             & (start[:, s0:t1].unsqueeze(1) == start[:, t0:t1].unsqueeze(2))
         )  # [B, Q, S]
         keys, values = k[:, s0:t1], v[:, s0:t1]
-        if t0 + 1 < L:  # a cache entry is visible only from t <= L - 2
+        if cache_used and t0 + 1 < L:  # a cache entry is visible only from t <= L - 2
             cache_mask = (
                 fresh[:, t0:t1, None]
                 & (age < length).unsqueeze(1)
