@@ -128,7 +128,7 @@ PRESETS: dict[str, EncoderConfig] = {
         num_global=12,
         window=4,
         num_heads=4,
-        mixer_options={"mamba2": {"d_state": 16, "head_dim": 32, "chunk_size": 32}},
+        mixer_options={"mamba2": {"d_state": 16, "head_dim": 32}},
         text_layers=2,
         text_heads=4,
         max_instruction_length=96,
@@ -396,7 +396,7 @@ class ObservationEncoder(TensorDictModuleBase):
             for i, t in enumerate(todo):
                 found[t] = out[i, : len(ids[i])]
                 if cacheable:
-                    self._cache[t] = found[t]
+                    self._cache[t] = found[t].clone()  # not a view that keeps the batch alive
             while len(self._cache) > self.config.text_cache_size:
                 self._cache.popitem(last=False)
         return [found[t] for t in texts]

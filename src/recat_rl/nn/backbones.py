@@ -250,7 +250,7 @@ class PretrainedVision(nn.Module):
         size = self.image_size
         check_shape("images", images, (None, 3, size, size), ("N", "C", "H", "W"))
         x = ((images - self.mean) / self.std).to(self.model.dtype)
-        return self.model(pixel_values=x).last_hidden_state[:, self.skip :]
+        return self.model(pixel_values=x).last_hidden_state[:, self.skip :].to(images.dtype)
 
 
 class PretrainedText(nn.Module):
