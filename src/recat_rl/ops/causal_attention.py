@@ -161,7 +161,8 @@ def causal_attention_chunked(
     its own episode among its last ``L`` steps. Queries run in blocks of ``block_size``, each over
     the keys it can reach, so memory is ``O(block_size * (L + block_size))``, not ``O(T^2)``.
     Returns ``o [B, T, H, Dh]`` and the cache after the sequence: the last
-    ``min(L, steps in the current episode)`` entries, packed as the step form packs them.
+    ``min(L, steps in the current episode)`` entries, packed as the step form packs them. An
+    empty cache (``length == 0`` in every row) is skipped, at the cost of one host sync.
     ``scale`` defaults to ``Dh ** -0.5``; see the module docstring for ``reset`` and ``rope_base``.
     """
     _check(q, k, v, cache, ("B", "T", "H", "Dh"), rope_base)
@@ -216,7 +217,7 @@ def causal_attention_chunked(
 
 
 def _age(pos: torch.Tensor, L: int) -> torch.Tensor:
-    """``[B, L]``: how many steps before position ``pos`` each ring slot was written, minus 1."""
+    """``age [B, L] = (pos - 1 - i) mod L``: slot ``i`` holds episode position ``pos - 1 - age``."""
     return (pos.unsqueeze(1) - 1 - torch.arange(L, device=pos.device)).remainder(L)
 
 
