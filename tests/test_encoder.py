@@ -226,6 +226,13 @@ def test_pretrained_backbones_load_from_disk(pretrained_dirs, vision):
     assert a.shape == (2, 32) and (a - b).abs().max() > 1e-4
 
 
+def test_pretrained_backbone_by_name_from_the_package_cache(pretrained_dirs, monkeypatch):
+    monkeypatch.setenv("RECAT_RL_CACHE", str(pretrained_dirs))
+    e = tiny(vision="siglip", text="t5", vision_lora_rank=0, text_lora_rank=0)
+    assert e.num_parameters()[1] < e.num_parameters()[0]
+    assert e(frames((1,)))[keys.Z].shape == (1, 32)
+
+
 def test_missing_pretrained_path_names_it(tmp_path):
     missing = tmp_path / "no_such_model"
     with pytest.raises(FileNotFoundError, match="no_such_model"):

@@ -251,7 +251,8 @@ class ObservationEncoder(TensorDictModuleBase):
         **overrides,
     ) -> ObservationEncoder:
         """The ``paper`` or ``small`` configuration, with any :class:`EncoderConfig` field
-        overridden by keyword."""
+        overridden by keyword, e.g. ``vision="/models/siglip", text="/models/t5"`` for pretrained
+        backbones (frozen, LoRA rank 16 / 8) in place of the built-in ones."""
         if name not in PRESETS:
             raise ValueError(f"name: expected one of {sorted(PRESETS)}, got {name!r}")
         config = dataclasses.replace(
@@ -271,11 +272,6 @@ class ObservationEncoder(TensorDictModuleBase):
         """``(total, trainable)`` parameter counts."""
         params = list(self.parameters())
         return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
-
-    @property
-    def tokens_per_frame(self) -> int:
-        """Camera tokens + the proprioception token (instruction tokens come on top)."""
-        return len(self.cameras) * self.compressor.num_tokens + 1
 
     # -- input reading ------------------------------------------------------------------------
     def _images(self, td: TensorDictBase) -> torch.Tensor:
@@ -424,9 +420,8 @@ class ObservationEncoder(TensorDictModuleBase):
         texts = self._instructions(tensordict)
         distinct = list(dict.fromkeys(texts))
         index = {t: i for i, t in enumerate(distinct)}
-        inverse = torch.tensor([index[t] for t in texts], device=state.device)
-
         tokens, pad = self._instruction_tokens(distinct)  # [U, L, D]
+        inverse = torch.tensor([index[t] for t in texts], device=tokens.device)
         if pad is None:
             pooled = tokens.mean(dim=1)
         else:
