@@ -228,7 +228,7 @@ def random_state(mixer, B, dtype, seed=2):
 def mixer_loop(mixer, x, state, reset):
     ys = []
     for t in range(x.shape[1]):
-        if reset is not None:
+        if reset is not None and reset[:, t].any():
             keep = (~reset[:, t]).to(x.dtype)
             state = state.apply(lambda s, keep=keep: s * keep.view(-1, *[1] * (s.dim() - 1)))
         y, state = mixer.step(x[:, t], state)
@@ -286,12 +286,7 @@ def test_mixer_long_sequence_stays_finite(cls):
 def test_mixer_state_layout_and_width_option(cls):
     mixer = cls(D, num_heads=2, head_dim=4, expand_v=1.5, conv_size=3)
     shapes = {k: v.shape for k, v in mixer.init_state(5).items()}
-    assert shapes == {
-        "ssm": (5, 2, 4, 6),
-        "conv_q": (5, 2, 8),
-        "conv_k": (5, 2, 8),
-        "conv_v": (5, 2, 12),
-    }
+    assert shapes == {"ssm": (5, 2, 4, 6), "conv": (5, 2, 8 + 8 + 12)}
     assert cls.width_option == "head_dim"
 
     def count(m):

@@ -12,9 +12,11 @@ The published layer, per head ``h`` with key dim ``K = head_dim`` and value dim
 
 ``forward`` runs :func:`~recat_rl.ops.gated_delta_rule.gated_delta_rule_chunked`, ``step`` runs
 :func:`~recat_rl.ops.gated_delta_rule.gated_delta_rule_step`. State entries: ``"ssm"``
-``[H, K, V]`` and one conv state per short conv, ``"conv_q"``, ``"conv_k"`` ``[conv_size-1, H*K]``
-and ``"conv_v"`` ``[conv_size-1, H*V]``. Resets reach the convs and the kernel, so a reset at
-``t`` gives exactly what a fresh state gives.
+``[H, K, V]`` and ``"conv"`` ``[conv_size-1, 2*H*K + H*V]``: the q, k and v projections and their
+depthwise short convs are computed as one projection and one conv over the concatenated
+channels (the same function as three separate ones, in fewer ops), so one conv state holds the
+last inputs of all three. Resets reach the conv and the kernel, so a reset at ``t`` gives
+exactly what a fresh state gives.
 
 Parameters grow linearly with ``head_dim`` at fixed ``num_heads`` (``width_option``): about
 ``5 * d_model * num_heads * head_dim`` for ``expand_v=1``.
@@ -24,8 +26,8 @@ Examples:
     >>> mixer = GatedDeltaNet(32, num_heads=2)
     >>> x = torch.randn(3, 10, 32)
     >>> y, state = mixer(x)
-    >>> y.shape, state["ssm"].shape, state["conv_q"].shape
-    (torch.Size([3, 10, 32]), torch.Size([3, 2, 16, 16]), torch.Size([3, 3, 32]))
+    >>> y.shape, state["ssm"].shape, state["conv"].shape
+    (torch.Size([3, 10, 32]), torch.Size([3, 2, 16, 16]), torch.Size([3, 3, 96]))
     >>> y_t, _ = mixer.step(x[:, 0], mixer.init_state(3))
     >>> torch.allclose(y_t, y[:, 0], atol=1e-5)
     True
@@ -109,9 +111,9 @@ class DeltaMixerBase(Mixer):
         self.num_heads, self.head_dim, self.head_v_dim = num_heads, head_dim, int(head_v_dim)
         self.conv_size, self.chunk_size = conv_size, chunk_size
         self.key_dim, self.value_dim = num_heads * head_dim, num_heads * self.head_v_dim
-        dims = {"q": self.key_dim, "k": self.key_dim, "v": self.value_dim}
-        self.proj = nn.ModuleDict({n: nn.Linear(d_model, c, bias=False) for n, c in dims.items()})
-        self.conv = nn.ModuleDict({n: ShortConv(c, conv_size, bias=False) for n, c in dims.items()})
+        self.qkv_dims = [self.key_dim, self.key_dim, self.value_dim]
+        self.qkv_proj = nn.Linear(d_model, sum(self.qkv_dims), bias=False)
+        self.qkv_conv = ShortConv(sum(self.qkv_dims), conv_size, bias=False)
         self.o_norm = GatedRMSNorm(self.head_v_dim, eps=norm_eps)
         self.o_proj = nn.Linear(self.value_dim, d_model, bias=False)
         self.build_gates()
@@ -124,10 +126,10 @@ class DeltaMixerBase(Mixer):
         raise NotImplementedError(f"{type(self).__name__} must define gates()")
 
     def state_shapes(self) -> StateShapes:
-        shapes: StateShapes = {"ssm": ((self.num_heads, self.head_dim, self.head_v_dim), None)}
-        for n, conv in self.conv.items():
-            shapes[f"conv_{n}"] = ((self.conv_size - 1, conv.channels), None)
-        return shapes
+        return {
+            "ssm": ((self.num_heads, self.head_dim, self.head_v_dim), None),
+            "conv": ((self.conv_size - 1, sum(self.qkv_dims)), None),
+        }
 
     def _heads(self, z: torch.Tensor, dim: int) -> torch.Tensor:
         return z.unflatten(-1, (self.num_heads, dim))
@@ -136,16 +138,14 @@ class DeltaMixerBase(Mixer):
         self, x: torch.Tensor, state: TensorDict, reset: torch.Tensor | None, step: bool
     ) -> tuple[torch.Tensor, TensorDict]:
         """Shared body of ``_forward`` (``x [B, T, D]``) and ``_step`` (``x [B, D]``)."""
-        new, qkv = {}, []
-        for n, proj in self.proj.items():
-            conv, key = self.conv[n], f"conv_{n}"
-            if step:
-                y, new[key] = conv.step(proj(x), state[key])
-            else:
-                y, new[key] = conv(proj(x), state[key], reset)
-            qkv.append(F.silu(y))
-        q, k = (l2_normalize(self._heads(z, self.head_dim)) for z in qkv[:2])
-        v = self._heads(qkv[2], self.head_v_dim)
+        new = {}
+        if step:
+            qkv, new["conv"] = self.qkv_conv.step(self.qkv_proj(x), state["conv"])
+        else:
+            qkv, new["conv"] = self.qkv_conv(self.qkv_proj(x), state["conv"], reset)
+        q, k, v = F.silu(qkv).split(self.qkv_dims, dim=-1)
+        q, k = (l2_normalize(self._heads(z, self.head_dim)) for z in (q, k))
+        v = self._heads(v, self.head_v_dim)
         if step:
             o, ssm = self.step_kernel(q, k, v, *self.gates(x), state["ssm"])
         else:

@@ -14,16 +14,16 @@ channel-wise gates in place of the scalar ``alpha`` and ``beta``::
 
 ``forward`` runs :func:`~recat_rl.ops.gated_delta_rule2.gated_delta_rule2_chunked`, ``step``
 :func:`~recat_rl.ops.gated_delta_rule2.gated_delta_rule2_step`. State entries as in Gated
-DeltaNet: ``"ssm" [H, K, V]``, ``"conv_q"``, ``"conv_k"`` ``[conv_size-1, H*K]``, ``"conv_v"``
-``[conv_size-1, H*V]``. ``width_option = "head_dim"``: parameters grow about linearly with it.
+DeltaNet: ``"ssm" [H, K, V]`` and ``"conv" [conv_size-1, 2*H*K + H*V]`` (one short conv over the
+concatenated q, k, v channels). ``width_option = "head_dim"``: parameters grow about linearly with it.
 
 Examples:
     >>> import torch
     >>> mixer = GatedDeltaNet2(32, num_heads=2)
     >>> x = torch.randn(3, 10, 32)
     >>> y, state = mixer(x)
-    >>> y.shape, state["ssm"].shape, state["conv_v"].shape
-    (torch.Size([3, 10, 32]), torch.Size([3, 2, 16, 16]), torch.Size([3, 3, 32]))
+    >>> y.shape, state["ssm"].shape, state["conv"].shape
+    (torch.Size([3, 10, 32]), torch.Size([3, 2, 16, 16]), torch.Size([3, 3, 96]))
     >>> y_t, _ = mixer.step(x[:, 0], mixer.init_state(3))
     >>> torch.allclose(y_t, y[:, 0], atol=1e-5)
     True
