@@ -20,6 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "recat_rl.nn.selfcheck:main",
         "run every memory update rule: chunked-vs-step agreement and timing",
     ),
+    "collect": (
+        "recat_rl.data.collect:main",
+        "record scripted-expert demonstrations of a PyBullet task",
+    ),
 }
 
 

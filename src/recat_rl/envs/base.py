@@ -1,0 +1,208 @@
+"""The shared gymnasium environment of the Panda memory tasks.
+
+Every task is a :class:`PandaTaskEnv` subclass that builds its scene, parses its instruction,
+and updates its stage fields after each control step. The base class fixes the interface:
+
+- observation (a ``Dict`` space close to TorchRL's VLA layout): ``observation/image/side`` and
+  ``observation/image/wrist`` uint8 ``[3, H, W]`` (``H = W = image_size``, default 64),
+  ``observation/proprio`` float32 ``[8]`` (7 joint positions + gripper width; TorchRL's gym
+  wrapper renames any ``state`` key, so :func:`recat_rl.envs.make_env` renames ``proprio`` to
+  the VLA key ``("observation", "state")``), and ``language_instruction`` (text);
+- action: float32 ``[8]``, absolute joint position targets + gripper width, clipped to the
+  limits (see :mod:`recat_rl.envs.robot`); the action is held for one control period
+  (``1 / control_hz`` s, default 15 Hz) of ``240 / control_hz`` physics steps at 240 Hz, in
+  which the joints move towards the targets at their velocity limits;
+- reward: 1.0 at the step the task succeeds, else 0.0; ``terminated`` when the task reaches a
+  final outcome (success or an irrecoverable mistake), ``truncated`` after ``max_steps``;
+- ``info``: the task's stage fields (:attr:`stage_fields`) and ``success``.
+
+With ``render_images=False`` the images are all zeros (same spaces), for fast state-only runs.
+``reset(options={"instruction": ...})`` switches the instruction for one episode; other option
+keys are task layout overrides (documented per task) for constructed test cases.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+
+from recat_rl.envs._assets import add_box
+from recat_rl.envs.camera import CAMERAS, side_image, wrist_image
+from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW, HOME, MAX_WIDTH, Panda
+
+SIM_HZ = 240
+
+
+class PandaTaskEnv(gym.Env):
+    """Base class of the Panda tasks; see the module docstring for the contract."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 15}
+    task: ClassVar[str] = ""
+    stage_fields: ClassVar[dict[str, type]] = {}
+
+    def __init__(
+        self,
+        instruction: str | None = None,
+        image_size: int = 64,
+        render_images: bool = True,
+        control_hz: float = 15.0,
+        max_steps: int | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        if not isinstance(image_size, int) or not 16 <= image_size <= 512:
+            raise ValueError(f"image_size: expected an int in [16, 512], got {image_size!r}")
+        if not SIM_HZ % control_hz == 0 or control_hz <= 0:
+            raise ValueError(f"control_hz: expected a divisor of {SIM_HZ}, got {control_hz!r}")
+        self.image_size = image_size
+        self.render_images = render_images
+        self.control_hz = float(control_hz)
+        self.substeps = int(SIM_HZ // control_hz)
+        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+            raise ValueError(f"max_steps: expected a positive int or None, got {max_steps!r}")
+        self._max_steps = max_steps
+        self.render_mode = render_mode
+        self.default_instruction = instruction or self.make_instruction()
+        self.parse_instruction(self.default_instruction)  # fail early on a bad instruction
+        self.instruction = self.default_instruction
+        image = gym.spaces.Box(0, 255, (3, image_size, image_size), np.uint8)
+        self.observation_space = gym.spaces.Dict(
+            {
+                "observation": gym.spaces.Dict(
+                    {
+                        "image": gym.spaces.Dict({c: image for c in CAMERAS}),
+                        "proprio": gym.spaces.Box(
+                            np.append(ACTION_LOW[:7], 0.0).astype(np.float32),
+                            np.append(ACTION_HIGH[:7], MAX_WIDTH).astype(np.float32),
+                            dtype=np.float32,
+                        ),
+                    }
+                ),
+                "language_instruction": gym.spaces.Text(256, min_length=1),
+            }
+        )
+        self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
+        self.client = p.connect(p.DIRECT)
+        self.arm: Panda | None = None
+        self.t = 0
+
+    # -- task hooks ----------------------------------------------------------------------------
+    def make_instruction(self) -> str:
+        """The default instruction of the task."""
+        raise NotImplementedError
+
+    def parse_instruction(self, instruction: str) -> None:
+        """Read the task parameters from ``instruction``; raise ``ValueError`` if unsupported."""
+        raise NotImplementedError
+
+    def step_limit(self) -> int:
+        """The default episode length (steps) for the parsed instruction."""
+        raise NotImplementedError
+
+    def build_scene(self, options: dict[str, Any]) -> None:
+        """Create the task objects at (random or given) positions."""
+        raise NotImplementedError
+
+    def update_stage(self) -> bool:
+        """Update the stage fields after a control step; return ``True`` when terminal."""
+        raise NotImplementedError
+
+    def stage(self) -> dict[str, Any]:
+        """The current stage fields (keys of :attr:`stage_fields`)."""
+        raise NotImplementedError
+
+    @property
+    def success(self) -> bool:
+        raise NotImplementedError
+
+    # -- helpers for the tasks ------------------------------------------------------------------
+    @property
+    def max_steps(self) -> int:
+        """Steps before truncation: the ``max_steps`` argument, else the task's limit."""
+        return self.step_limit() if self._max_steps is None else self._max_steps
+
+    @property
+    def time_s(self) -> float:
+        """Seconds since the episode start."""
+        return self.t / self.control_hz
+
+    def position(self, body: int) -> np.ndarray:
+        return np.array(p.getBasePositionAndOrientation(body, physicsClientId=self.client)[0])
+
+    def box(self, half, pos, rgba, mass=0.0) -> int:
+        return add_box(self.client, half, pos, rgba, mass)
+
+    def sample_xy(self, taken: list[np.ndarray], min_dist: float, low, high) -> np.ndarray:
+        """A random table position at least ``min_dist`` from every position in ``taken``."""
+        for _ in range(1000):
+            xy = self.np_random.uniform(low, high)
+            if all(np.linalg.norm(xy - q[:2]) >= min_dist for q in taken):
+                return xy
+        raise RuntimeError("sample_xy: could not place an object; the workspace is too crowded")
+
+    # -- gymnasium API -----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        instruction = options.pop("instruction", None) or self.default_instruction
+        self.parse_instruction(instruction)
+        self.instruction = instruction
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(1.0 / SIM_HZ, physicsClientId=c)
+        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
+        p.createMultiBody(0, plane, physicsClientId=c)
+        add_box(c, (0.6, 0.7, 0.005), (0.45, 0.0, -0.005), (0.55, 0.45, 0.35, 1.0))
+        self.arm = Panda(c)
+        self.arm.reset(HOME, MAX_WIDTH)
+        self.t = 0
+        self.build_scene(options)
+        if options:
+            raise ValueError(f"options: unknown keys {sorted(options)} for task {self.task!r}")
+        for _ in range(self.substeps):
+            p.stepSimulation(physicsClientId=c)
+        return self._observation(), self._info()
+
+    def step(self, action):
+        self.arm.command(action)
+        for _ in range(self.substeps):
+            self.arm.track(1.0 / SIM_HZ)
+            p.stepSimulation(physicsClientId=self.client)
+        self.arm.sync()
+        self.arm.update_grasp()
+        self.t += 1
+        terminated = bool(self.update_stage())
+        truncated = self.t >= self.max_steps and not terminated
+        reward = 1.0 if (terminated and self.success) else 0.0
+        return self._observation(), reward, terminated, truncated, self._info()
+
+    def render(self) -> np.ndarray:
+        """The side camera as ``[H, W, 3]`` uint8 (gymnasium's ``rgb_array``)."""
+        return side_image(self.client, self.image_size).transpose(1, 2, 0)
+
+    def close(self) -> None:
+        if self.client is not None and p.isConnected(self.client):
+            p.disconnect(self.client)
+        self.client = None
+
+    def _observation(self) -> dict[str, Any]:
+        size = self.image_size
+        if self.render_images:
+            images = {
+                "side": side_image(self.client, size),
+                "wrist": wrist_image(self.client, self.arm, size),
+            }
+        else:
+            images = {c: np.zeros((3, size, size), np.uint8) for c in CAMERAS}
+        return {
+            "observation": {"image": images, "proprio": self.arm.proprio()},
+            "language_instruction": self.instruction,
+        }
+
+    def _info(self) -> dict[str, Any]:
+        info = {k: self.stage_fields[k](v) for k, v in self.stage().items()}
+        info["success"] = bool(self.success)
+        return info

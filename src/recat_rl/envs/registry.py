@@ -1,0 +1,52 @@
+"""Task names, gymnasium ids and registration.
+
+Short names (for :func:`recat_rl.envs.make_env`) map to gymnasium ids registered under the
+``recat_rl/`` namespace when :mod:`recat_rl.envs` is imported.
+
+Examples:
+    >>> TASKS["count"]
+    'recat_rl/Count-v0'
+    >>> gym_id("sorting")
+    Traceback (most recent call last):
+    ...
+    ValueError: task: unknown task 'sorting'; known tasks: ['count', 'pick_place', 'recall', 'timer']
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+TASKS: dict[str, str] = {
+    "count": "recat_rl/Count-v0",
+    "timer": "recat_rl/Timer-v0",
+    "recall": "recat_rl/Recall-v0",
+    "pick_place": "recat_rl/PickPlace-v0",
+}
+ENTRY_POINTS: dict[str, str] = {
+    "count": "recat_rl.envs.count:CountEnv",
+    "timer": "recat_rl.envs.timer:TimerEnv",
+    "recall": "recat_rl.envs.recall:RecallEnv",
+    "pick_place": "recat_rl.envs.pick_place:PickPlaceEnv",
+}
+
+
+def gym_id(task: str) -> str:
+    """The gymnasium id of a short task name (or of an id, returned unchanged)."""
+    if task in TASKS:
+        return TASKS[task]
+    if task in TASKS.values():
+        return task
+    raise ValueError(f"task: unknown task {task!r}; known tasks: {sorted(TASKS)}")
+
+
+def task_name(task: str) -> str:
+    """The short name of a task given by short name or gymnasium id."""
+    ident = gym_id(task)
+    return next(name for name, i in TASKS.items() if i == ident)
+
+
+def register() -> None:
+    """Register every task with gymnasium (idempotent)."""
+    for name, ident in TASKS.items():
+        if ident not in gym.registry:
+            gym.register(id=ident, entry_point=ENTRY_POINTS[name])
