@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
+import time
 
 import torch
 from tensordict import TensorDict
@@ -25,7 +27,6 @@ from tensordict import TensorDict
 from _common import write_results
 from recat_rl import keys
 from recat_rl.modules.encoder import ObservationEncoder
-from recat_rl.nn.selfcheck import median_time
 
 CAMERAS = ("side", "wrist")
 STATE_DIM = 8
@@ -39,6 +40,19 @@ def frames(batch: int, size: int) -> TensorDict:
         td.set(keys.image(cam), torch.randint(0, 256, (batch, 3, size, size), dtype=torch.uint8))
     td.set(keys.INSTRUCTION, INSTRUCTION)
     return td
+
+
+def median_time(fn, repeats: int, warmup: int = 3) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` runs, after ``warmup`` untimed runs (the
+    first calls of a new shape pay for oneDNN primitive creation and allocator growth)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def counts(enc: ObservationEncoder) -> dict:
@@ -110,7 +124,7 @@ def main() -> None:
             "state_dim": STATE_DIM,
             "instruction": INSTRUCTION,
             "repeats": args.repeats,
-            "timing": "median wall time over repeats after one warm-up, CPU",
+            "timing": "median wall time over repeats after 3 warm-up calls, CPU",
             "load_average_1_5_15min": {"before": load_before, "after": os.getloadavg()},
             "throughput": rows,
             "parameters": params,

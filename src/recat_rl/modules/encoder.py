@@ -107,7 +107,7 @@ class EncoderConfig:
     vision_width: int | None = None
     text_width: int | None = None
     text_layers: int = 2
-    text_heads: int = 4
+    text_heads: int = 12
     max_instruction_length: int = 128
     truncate_instruction: bool = False
     freeze_vision: bool | None = None
@@ -151,7 +151,7 @@ def _flatten(value, depth: int) -> list:
     if depth == 0:
         return [value]
     if not isinstance(value, (list, tuple)):
-        return [value]  # one value shared by the whole batch is handled by the caller
+        return [value]  # malformed: the caller's length check reports it
     return [x for v in value for x in _flatten(v, depth - 1)]
 
 
@@ -160,7 +160,10 @@ class ObservationEncoder(TensorDictModuleBase):
 
     ``in_keys``: one image key per camera (in ``config.cameras`` order), then the state key,
     then the instruction key (defaults from :mod:`recat_rl.keys`); ``out_keys``: ``[keys.Z]``.
-    See the module docstring for the architecture, the cache and the input checks.
+    ``vision`` / ``text``: backbone objects following the protocols of
+    :mod:`recat_rl.nn.backbones`, used in place of the configured ones (frozen only where
+    ``config.freeze_*`` is True). See the module docstring for the architecture, the cache and
+    the input checks.
     """
 
     def __init__(
