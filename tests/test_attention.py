@@ -20,6 +20,16 @@ from recat_rl.ops.causal_attention import (
 TOL = {torch.float64: 1e-6, torch.float32: 2e-3}
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The tensors here are tiny: intra-op threads only add synchronization, which dominates
+    when the cores are shared (10x slower under load), so this module runs on one thread."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def rel_rms(a: torch.Tensor, b: torch.Tensor) -> float:
     a, b = a.double(), b.double()
     return ((a - b).pow(2).mean().sqrt() / b.pow(2).mean().sqrt().clamp_min(1e-30)).item()
