@@ -128,6 +128,22 @@ def test_query_blocks_equal_step_loop(block_size, L):
     assert rel_rms(c.k, c_loop.k) <= 1e-12 and rel_rms(c.v, c_loop.v) <= 1e-12
 
 
+def test_step_with_more_entries_than_steps():
+    """A cache whose length exceeds its position (e.g. ``pos`` rewritten by a caller) is still
+    attended over in full by the step form, as by the chunked form."""
+    torch.manual_seed(5)
+    B, H, Dh, L = 2, 2, 4, 6
+    cache = empty_cache(B, L, H, Dh, dtype=torch.float64)
+    for _ in range(8):
+        cache = causal_attention_step(*torch.randn(3, B, H, Dh, dtype=torch.float64), cache)[1]
+    cache = cache._replace(pos=torch.tensor([1, 3]))
+    q, k, v = torch.randn(3, B, H, Dh, dtype=torch.float64)
+    o, c = causal_attention_step(q, k, v, cache)
+    o_chunk, c_chunk = causal_attention_chunked(q[:, None], k[:, None], v[:, None], cache)
+    assert rel_rms(o, o_chunk[:, 0]) <= 1e-12
+    assert torch.equal(c.k, c_chunk.k) and torch.equal(c.length, c_chunk.length)
+
+
 # -- agreement with plain softmax attention ----------------------------------------------------
 
 

@@ -265,16 +265,22 @@ def causal_attention_step(
     if rope_base is not None:
         cos, sin = _rotation(cache.pos, Dh, rope_base, q.dtype)
         q, k = _rotate(q, cos, sin), _rotate(k, cos, sin)
+    slot = (torch.arange(q.shape[0], device=q.device), cache.pos.remainder(L))
+    new_k = cache.k.index_put(slot, k.to(cache.k.dtype))  # a copy with one slot per row written
+    new_v = cache.v.index_put(slot, v.to(cache.v.dtype))
     pos, length = cache.pos + 1, (cache.length + 1).clamp(max=L)
-    age = _age(pos, L)  # 0 at the slot written now
-    write = (age == 0)[..., None, None]
-    new_k = torch.where(write, k.unsqueeze(1).to(cache.k.dtype), cache.k)
-    new_v = torch.where(write, v.unsqueeze(1).to(cache.v.dtype), cache.v)
+    valid = _age(pos, L) < length.unsqueeze(1)  # [B, L]
+    keys, values = new_k, new_v
+    if q.device.type == "cpu":
+        # a row's valid slots lie below min(pos, L) unless it holds more entries than steps:
+        # attend over that prefix only (one host read; cost then grows with the episode)
+        n = min(L, int(torch.where(length > pos, L, pos).max()))
+        keys, values, valid = new_k[:, :n], new_v[:, :n], valid[:, :n]
     o = F.scaled_dot_product_attention(
         q.unsqueeze(2),  # [B, H, 1, Dh]
-        new_k.to(q.dtype).transpose(1, 2),
-        new_v.to(q.dtype).transpose(1, 2),
-        attn_mask=(age < length.unsqueeze(1))[:, None, None, :],
+        keys.to(q.dtype).transpose(1, 2),
+        values.to(q.dtype).transpose(1, 2),
+        attn_mask=valid[:, None, None, :],
         scale=scale,
     )
     return o.squeeze(2), KVCache(new_k, new_v, length, pos)
