@@ -3,9 +3,9 @@
 Cache (:class:`KVCache`): ``k``, ``v`` ``[B, L, H, Dh]`` with ``L = max_context``, ``length``
 int64 ``[B]`` (valid entries, ``0 <= length <= L``) and ``pos`` int64 ``[B]`` (steps seen since
 the episode start; the position used by the rotary embedding). Packing: a ring buffer, the
-step at episode position ``p`` is stored at slot ``p mod L``; slot ``i`` holds the entry written
-``age_i = (pos - 1 - i) mod L`` steps ago, valid iff ``age_i < length``. A step writes one slot
-and moves nothing. Keys are stored already rotated.
+step at episode position ``p`` is stored at slot ``p mod L``: slot ``i`` holds position
+``pos - 1 - age_i`` with ``age_i = (pos - 1 - i) mod L`` and is valid iff ``age_i < length``. A
+step writes one slot and moves nothing. Keys are stored already rotated.
 
 Full-cache rule (sliding window): when the cache is full the oldest entry is dropped, so step
 ``t`` attends to the last ``L`` steps of its episode, itself included,
