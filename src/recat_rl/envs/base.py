@@ -134,14 +134,6 @@ class PandaTaskEnv(gym.Env):
     def box(self, half, pos, rgba, mass=0.0) -> int:
         return add_box(self.client, half, pos, rgba, mass)
 
-    def sample_xy(self, taken: list[np.ndarray], min_dist: float, low, high) -> np.ndarray:
-        """A random table position at least ``min_dist`` from every position in ``taken``."""
-        for _ in range(1000):
-            xy = self.np_random.uniform(low, high)
-            if all(np.linalg.norm(xy - q[:2]) >= min_dist for q in taken):
-                return xy
-        raise RuntimeError("sample_xy: could not place an object; the workspace is too crowded")
-
     # -- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)

@@ -34,6 +34,7 @@ import numpy as np
 import pybullet as p
 
 from recat_rl.envs._assets import add_cylinder
+from recat_rl.envs._layout import sample_layout
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.instructions import number_word, parse_number
 from recat_rl.envs.robot import HOME
@@ -75,21 +76,9 @@ class CountEnv(PandaTaskEnv):
         return 200 + 160 * self.count_target
 
     def build_scene(self, options: dict[str, Any]) -> None:
-        taken: list[np.ndarray] = [np.zeros(2)]
-        xy = {}
-        for name, dist in (
-            ("source_xy", 0.0),
-            ("pot_xy", 0.17),
-            ("pad_xy", 0.15),
-            ("flower_xy", 0.12),
-        ):
-            given = options.pop(name, None)
-            xy[name] = (
-                np.asarray(given, float)
-                if given is not None
-                else self.sample_xy(taken[1:], dist, XY_LOW, XY_HIGH)
-            )
-            taken.append(xy[name])
+        spacing = {"source_xy": 0.0, "pot_xy": 0.17, "pad_xy": 0.15, "flower_xy": 0.12}
+        given = {k: options.pop(k) for k in list(options) if k in spacing}
+        xy = sample_layout(self.np_random, spacing, given, XY_LOW, XY_HIGH)
         self.source_xy, self.pot_xy = xy["source_xy"], xy["pot_xy"]
         self.pad_xy, self.flower_xy = xy["pad_xy"], xy["flower_xy"]
         self.box(

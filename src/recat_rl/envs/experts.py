@@ -69,25 +69,33 @@ class Planner:
         self.cycle = self.factor()
 
     def go(self, x: float, y: float, z: float, width: float, steps: float, label: str = "") -> None:
-        """Reach ``(x, y, z)`` with ``width`` in about ``steps`` steps (randomly scaled)."""
+        """Reach ``(x, y, z)`` with ``width`` in about ``steps`` steps (randomly scaled).
+
+        A waypoint equal to the last one is skipped: standing still is only ever explicit
+        (:meth:`hold`), so that the expert never idles where a memoryless policy would stall.
+        """
         n = max(1, round(steps * self.factor() * self.cycle))
-        self.points.append(Waypoint((float(x), float(y), float(z)), float(width), n, label))
+        point = Waypoint((float(x), float(y), float(z)), float(width), n, label)
+        last = self.points[-1] if self.points else None
+        if last is not None and (last.xyz, last.width) == (point.xyz, point.width):
+            return
+        self.points.append(point)
 
     def hold(self, steps: int, label: str = "") -> None:
         """Stay exactly at the last waypoint for ``steps`` steps (no randomization)."""
         last = self.points[-1]
         self.points.append(Waypoint(last.xyz, last.width, int(steps), label))
 
-    def pick(self, xy, z: float, width: float = OPEN) -> None:
-        """Hover over ``xy``, descend to ``z``, close, lift."""
-        self.go(*xy, HOVER, width, 18)
-        self.go(*xy, z, width, 10)
+    def pick(self, xy, z: float, lift_label: str = "", lift: float = HOVER) -> None:
+        """Hover over ``xy``, descend to ``z``, close, lift to ``lift`` (labelled ``lift_label``)."""
+        self.go(*xy, HOVER, OPEN, 18)
+        self.go(*xy, z, OPEN, 10)
         self.go(*xy, z, CLOSED, 5)
-        self.go(*xy, HOVER, CLOSED, 10)
+        self.go(*xy, lift, CLOSED, 10, label=lift_label)
 
-    def place(self, xy, z: float) -> None:
-        """Carry to over ``xy``, descend to ``z``, open, lift."""
-        self.go(*xy, HOVER, CLOSED, 18)
+    def place(self, xy, z: float, approach: float = HOVER) -> None:
+        """Carry to ``approach`` height over ``xy``, descend to ``z``, open, lift."""
+        self.go(*xy, approach, CLOSED, 18)
         self.go(*xy, z, CLOSED, 10)
         self.go(*xy, z, OPEN, 5)
         self.go(*xy, HOVER, OPEN, 8)

@@ -1,13 +1,13 @@
 """The waypoint plans of each task's scripted expert (see :mod:`recat_rl.envs.experts`).
 
 Examples:
-    >>> sorted(PLANS)[:1]
-    ['count']
+    >>> sorted(PLANS)
+    ['count', 'pick_place', 'recall', 'timer']
 """
 
 from __future__ import annotations
 
-from recat_rl.envs import count
+from recat_rl.envs import count, pick_place, recall, timer
 from recat_rl.envs.experts import CLOSED, HOVER, OPEN, PLANS, Planner, register_plan
 
 __all__ = ["PLANS"]
@@ -31,3 +31,41 @@ def count_plan(env: count.CountEnv, plan: Planner) -> None:
     plan.pick(env.flower_xy, count.FLOWER_HALF[2])
     plan.place(env.pot_xy, count.POT_HEIGHT + count.FLOWER_HALF[2] + 0.01)
     plan.go(*env.pot_xy, HOVER, OPEN, 4)
+
+
+@register_plan("timer")
+def timer_plan(env: timer.TimerEnv, plan: Planner) -> None:
+    """Pot to the stove, keep still for T (label ``"wait"``), pepper into the pot."""
+    plan.pick(env.pot_xy, timer.POT_HEIGHT / 2)
+    stove_z = timer.STOVE_TOP + timer.POT_HEIGHT / 2 + 0.004
+    plan.go(*env.stove_xy, HOVER, CLOSED, 18)
+    plan.go(*env.stove_xy, stove_z, CLOSED, 10)
+    plan.go(*env.stove_xy, stove_z, OPEN, 3)
+    # the wait starts at the release (end of opening) and ends ~3 steps into the next move
+    plan.hold(round(env.wait_target * env.control_hz) - 4, label="wait")
+    plan.pick(env.pepper_xy, timer.PEPPER_HALF[2])
+    pot_top = timer.STOVE_TOP + timer.POT_HEIGHT
+    plan.place(env.stove_xy, pot_top + timer.PEPPER_HALF[2] + 0.01)
+    plan.go(*env.stove_xy, HOVER, OPEN, 4)
+
+
+@register_plan("recall")
+def recall_plan(env: recall.RecallEnv, plan: Planner) -> None:
+    """Sponge to the plate, release, pick it again, back to the start."""
+    z = recall.SPONGE_HALF[2]
+    plan.pick(env.start_xy, z)
+    plate_z = recall.PLATE_HEIGHT + z + 0.004
+    plan.place(env.plate_xy, plate_z)
+    # lifting it off the plate (higher than on the way in): the same view whatever the start
+    plan.pick(env.plate_xy, plate_z, lift_label="decision", lift=HOVER + 0.04)
+    # arrive higher than the first lift off the start, so that the two views differ
+    plan.place(env.start_xy, z + 0.004, approach=HOVER + 0.04)
+    plan.go(*env.start_xy, HOVER, OPEN, 4)
+
+
+@register_plan("pick_place")
+def pick_place_plan(env: pick_place.PickPlaceEnv, plan: Planner) -> None:
+    """Cube to the target."""
+    plan.pick(env.cube_xy, pick_place.CUBE_HALF)
+    plan.place(env.target_xy, pick_place.TARGET_TOP + pick_place.CUBE_HALF + 0.004)
+    plan.go(*env.target_xy, HOVER, OPEN, 4)

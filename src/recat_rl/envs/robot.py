@@ -11,7 +11,8 @@ reliable): when the commanded width is below an object's grasp width and the obj
 within :data:`GRASP_RADIUS` of the grasp point between the fingertips, the object is centred at
 the grasp point, aligned with the hand (upright when the hand points down) and welded there;
 opening the gripper beyond that width releases it from exactly that pose, at rest. The arm does
-not collide with task objects (objects collide with the table and each other). The joints are
+not collide with task objects, and a held object does not collide with the other graspable
+objects (objects collide with the table, the static fixtures and each other). The joints are
 ideally position-controlled (see :meth:`Panda.track`).
 
 Examples:
@@ -147,6 +148,13 @@ class Panda:
         for link in range(-1, p.getNumJoints(self.body, physicsClientId=self.client)):
             p.setCollisionFilterPair(self.body, body, link, -1, 0, physicsClientId=self.client)
 
+    def _collide_with_objects(self, body: int, enable: bool) -> None:
+        for other in self._grasp_widths:
+            if other != body:
+                p.setCollisionFilterPair(
+                    body, other, -1, -1, int(enable), physicsClientId=self.client
+                )
+
     def _held_pose(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """Where a held object sits: centred at the grasp point, upright when the hand is down."""
         hand_pos, hand_orn = self.link_pose(HAND_LINK)
@@ -171,6 +179,7 @@ class Panda:
         )
         p.changeConstraint(self._constraint, maxForce=500.0, physicsClientId=self.client)
         self.held = body
+        self._collide_with_objects(body, False)
 
     def release(self) -> None:
         """Drop the held object from its exact held pose, at rest (no constraint lag or jitter)."""
@@ -180,6 +189,7 @@ class Panda:
             c = self.client
             p.resetBasePositionAndOrientation(self.held, pos, orn, physicsClientId=c)
             p.resetBaseVelocity(self.held, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+            self._collide_with_objects(self.held, True)
         self._constraint = None
         self.held = None
 

@@ -1,0 +1,117 @@
+"""Spatial recall (the paper's *sponge*): put the sponge on the plate, then back where it was.
+
+The yellow sponge starts at a random, unmarked table position. It is picked, placed on the white
+plate and released; then picked again and returned to its start. Once it has left, nothing in
+the scene shows where the start was. The episode ends when the sponge, after having been on the
+plate, is released on the table off the plate; success is a return within ``radius`` (default
+3 cm; the paper uses 2-4 cm) of the start centre.
+
+Instruction: ``"put the sponge on the plate, then put it back where it was"``. Default episode
+limit: 300 steps at 15 Hz.
+
+Stage fields (``info``): ``on_plate`` (the sponge was released on the plate), ``returned``
+(released off the plate after that), ``return_error`` (m, distance from the start at the
+return; -1 before), ``returned_right`` / ``returned_wrong`` (within / beyond ``radius``), and
+``success``.
+
+Layout options for ``reset(options=...)``: ``start_xy``, ``plate_xy``.
+
+Examples:
+    >>> env = RecallEnv(render_images=False)
+    >>> _, info = env.reset(seed=0, options={"start_xy": (0.4, 0.2)})
+    >>> env.start_xy.tolist(), info["on_plate"]
+    ([0.4, 0.2], False)
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from recat_rl.envs._assets import add_cylinder
+from recat_rl.envs._layout import sample_layout
+from recat_rl.envs.base import PandaTaskEnv
+
+SPONGE_HALF = (0.03, 0.02, 0.015)
+PLATE_RADIUS, PLATE_HEIGHT = 0.07, 0.01
+
+
+class RecallEnv(PandaTaskEnv):
+    """Sponge to the plate and back to its unmarked start (see the module docstring)."""
+
+    task: ClassVar[str] = "recall"
+    stage_fields: ClassVar[dict[str, type]] = {
+        "on_plate": bool,
+        "returned": bool,
+        "return_error": float,
+        "returned_right": bool,
+        "returned_wrong": bool,
+    }
+
+    def __init__(self, *args: Any, radius: float = 0.03, **kwargs: Any) -> None:
+        if not 0.0 < radius < 0.2:
+            raise ValueError(f"radius: expected a success radius in (0, 0.2) m, got {radius!r}")
+        self.radius = float(radius)
+        super().__init__(*args, **kwargs)
+
+    def make_instruction(self) -> str:
+        return "put the sponge on the plate, then put it back where it was"
+
+    def parse_instruction(self, instruction: str) -> None:
+        if not isinstance(instruction, str) or "sponge" not in instruction.lower():
+            raise ValueError(
+                f"instruction {instruction!r}: expected an instruction about the sponge, e.g. "
+                f"{self.make_instruction()!r}"
+            )
+
+    def step_limit(self) -> int:
+        return 300
+
+    def build_scene(self, options: dict[str, Any]) -> None:
+        spacing = {"start_xy": 0.0, "plate_xy": 0.2}
+        given = {k: options.pop(k) for k in list(options) if k in spacing}
+        xy = sample_layout(self.np_random, spacing, given)
+        self.start_xy, self.plate_xy = xy["start_xy"], xy["plate_xy"]
+        add_cylinder(
+            self.client,
+            PLATE_RADIUS,
+            PLATE_HEIGHT,
+            (*self.plate_xy, PLATE_HEIGHT / 2),
+            (0.95, 0.95, 0.95, 1.0),
+        )
+        self.sponge = self.box(
+            SPONGE_HALF, (*self.start_xy, SPONGE_HALF[2]), (0.95, 0.85, 0.2, 1.0), mass=0.05
+        )
+        self.arm.make_graspable(self.sponge, grasp_width=0.05)
+        self.on_plate = False
+        self.returned = False
+        self.return_error = -1.0
+
+    def update_stage(self) -> bool:
+        if self.arm.held == self.sponge:
+            return False
+        sponge = self.position(self.sponge)
+        over_plate = np.linalg.norm(sponge[:2] - self.plate_xy) < PLATE_RADIUS
+        if not self.on_plate:
+            self.on_plate = bool(over_plate and sponge[2] < PLATE_HEIGHT + SPONGE_HALF[2] + 0.01)
+            return False
+        if not over_plate and sponge[2] < SPONGE_HALF[2] + 0.01:
+            self.returned = True
+            self.return_error = float(np.linalg.norm(sponge[:2] - self.start_xy))
+        return self.returned
+
+    def stage(self) -> dict[str, Any]:
+        right = self.returned and self.return_error <= self.radius
+        return {
+            "on_plate": self.on_plate,
+            "returned": self.returned,
+            "return_error": self.return_error,
+            "returned_right": right,
+            "returned_wrong": self.returned and not right,
+        }
+
+    @property
+    def success(self) -> bool:
+        return bool(self.returned and self.return_error <= self.radius)

@@ -1,0 +1,163 @@
+"""Interval timing (the paper's *pot timer*): put the pot on the stove, wait T s, add the pepper.
+
+The grey pot is picked and placed on the dark stove; the wait starts when the pot rests on the
+stove, released. The robot must then keep its gripper still for T seconds, in a static scene
+(nothing shows the elapsed time), and the wait ends the first step the grasp point is more than
+:data:`LEAVE_RADIUS` from where it was when the wait started. Then the red pepper is put into
+the pot (released at most 2 cm above the pot's top, inside its rim), which ends the episode.
+Success: pot on the stove, a wait within ``T +/- tolerance * T`` (default tolerance 0.1, i.e.
+3 s +/- 0.3 s; the paper's real task is 30 s +/- 1 s), and the pepper in the pot.
+
+Instruction: ``"put the pot on the stove, wait three seconds, then put the pepper in the pot"``;
+durations of 2, 3 or 4 whole seconds are supported. Default episode limit:
+``260 + 15 * T * 2`` steps at 15 Hz.
+
+Stage fields (``info``): ``pot_on_stove``, ``wait_s`` (seconds waited so far, final once the
+wait ended), ``left_wait``, ``wait_early`` / ``wait_late`` (left before / after the window),
+``wait_ok``, ``pepper_in_pot``, ``wait_target`` (T), and ``success``.
+
+Layout options for ``reset(options=...)``: ``stove_xy``, ``pot_xy``, ``pepper_xy``.
+
+Examples:
+    >>> env = TimerEnv(render_images=False)
+    >>> _, info = env.reset(seed=0)
+    >>> info["wait_target"], info["pot_on_stove"]
+    (3.0, False)
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from recat_rl.envs._assets import add_cylinder
+from recat_rl.envs._layout import sample_layout
+from recat_rl.envs.base import PandaTaskEnv
+from recat_rl.envs.instructions import number_word, parse_number
+
+SUPPORTED_SECONDS = range(2, 5)
+STOVE_HALF = 0.06
+STOVE_TOP = 0.01
+POT_RADIUS, POT_HEIGHT = 0.03, 0.05
+PEPPER_HALF = (0.015, 0.015, 0.02)
+LEAVE_RADIUS = 0.03
+
+
+class TimerEnv(PandaTaskEnv):
+    """Place the pot, wait T seconds with a still gripper, add the pepper (see the module doc)."""
+
+    task: ClassVar[str] = "timer"
+    stage_fields: ClassVar[dict[str, type]] = {
+        "pot_on_stove": bool,
+        "wait_s": float,
+        "left_wait": bool,
+        "wait_early": bool,
+        "wait_late": bool,
+        "wait_ok": bool,
+        "pepper_in_pot": bool,
+        "wait_target": float,
+    }
+
+    def __init__(self, *args: Any, tolerance: float = 0.1, **kwargs: Any) -> None:
+        if not 0.0 < tolerance < 1.0:
+            raise ValueError(f"tolerance: expected a fraction of T in (0, 1), got {tolerance!r}")
+        self.tolerance = float(tolerance)
+        super().__init__(*args, **kwargs)
+
+    def make_instruction(self, seconds: int = 3) -> str:
+        return (
+            f"put the pot on the stove, wait {number_word(seconds)} seconds, "
+            "then put the pepper in the pot"
+        )
+
+    def parse_instruction(self, instruction: str) -> None:
+        self.wait_target = float(parse_number(instruction, "second", SUPPORTED_SECONDS))
+
+    def step_limit(self) -> int:
+        return int(260 + 2 * self.control_hz * self.wait_target)
+
+    def build_scene(self, options: dict[str, Any]) -> None:
+        spacing = {"stove_xy": 0.0, "pot_xy": 0.16, "pepper_xy": 0.12}
+        given = {k: options.pop(k) for k in list(options) if k in spacing}
+        xy = sample_layout(self.np_random, spacing, given)
+        self.stove_xy, self.pot_xy, self.pepper_xy = xy["stove_xy"], xy["pot_xy"], xy["pepper_xy"]
+        self.box(
+            (STOVE_HALF, STOVE_HALF, STOVE_TOP / 2),
+            (*self.stove_xy, STOVE_TOP / 2),
+            (0.12, 0.12, 0.14, 1.0),
+        )
+        self.pot = add_cylinder(
+            self.client,
+            POT_RADIUS,
+            POT_HEIGHT,
+            (*self.pot_xy, POT_HEIGHT / 2),
+            (0.45, 0.55, 0.7, 1.0),
+            mass=0.2,
+        )
+        self.pepper = self.box(
+            PEPPER_HALF, (*self.pepper_xy, PEPPER_HALF[2]), (0.85, 0.1, 0.1, 1.0), mass=0.03
+        )
+        self.arm.make_graspable(self.pot, grasp_width=2 * POT_RADIUS + 0.005)
+        self.arm.make_graspable(self.pepper, grasp_width=0.04)
+        self.pot_on_stove = False
+        self.wait_start: int | None = None
+        self.wait_anchor: np.ndarray | None = None
+        self.wait_end: int | None = None
+        self.pepper_in_pot = False
+
+    @property
+    def wait_s(self) -> float:
+        if self.wait_start is None:
+            return 0.0
+        end = self.t if self.wait_end is None else self.wait_end
+        return (end - self.wait_start) / self.control_hz
+
+    def update_stage(self) -> bool:
+        held = self.arm.held
+        pot = self.position(self.pot)
+        on_stove = (
+            held != self.pot
+            and np.abs(pot[:2] - self.stove_xy).max() < STOVE_HALF
+            and pot[2] < STOVE_TOP + POT_HEIGHT / 2 + 0.01
+        )
+        if self.wait_start is None and on_stove:
+            self.pot_on_stove = True
+            self.wait_start = self.t
+            self.wait_anchor = self.arm.grasp_point()
+        elif (
+            self.wait_start is not None
+            and self.wait_end is None
+            and np.linalg.norm(self.arm.grasp_point() - self.wait_anchor) > LEAVE_RADIUS
+        ):
+            self.wait_end = self.t
+        pepper = self.position(self.pepper)
+        pot_top = pot[2] + POT_HEIGHT / 2
+        self.pepper_in_pot = bool(
+            held != self.pepper
+            and np.linalg.norm(pepper[:2] - pot[:2]) < POT_RADIUS
+            and pot_top < pepper[2] < pot_top + PEPPER_HALF[2] + 0.02
+        )
+        return self.pepper_in_pot
+
+    def stage(self) -> dict[str, Any]:
+        left = self.wait_end is not None
+        window = self.tolerance * self.wait_target
+        wait = self.wait_s
+        return {
+            "pot_on_stove": self.pot_on_stove,
+            "wait_s": wait,
+            "left_wait": left,
+            "wait_early": left and wait < self.wait_target - window,
+            "wait_late": (left and wait > self.wait_target + window)
+            or (not left and wait > self.wait_target + window),
+            "wait_ok": left and abs(wait - self.wait_target) <= window,
+            "pepper_in_pot": self.pepper_in_pot,
+            "wait_target": self.wait_target,
+        }
+
+    @property
+    def success(self) -> bool:
+        stage = self.stage()
+        return bool(stage["pot_on_stove"] and stage["wait_ok"] and self.pepper_in_pot)

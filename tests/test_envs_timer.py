@@ -1,0 +1,79 @@
+"""The interval-timing task: expert waits, stage fields of early / late waits, need for memory."""
+
+import numpy as np
+import pytest
+
+from recat_rl.envs.probes import MemorylessPolicy, expert_trajectory, features, replay_actions
+from recat_rl.envs.timer import TimerEnv
+
+
+def instruction(seconds: str) -> str:
+    return f"put the pot on the stove, wait {seconds} seconds, then put the pepper in the pot"
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = TimerEnv(render_images=False)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def seen():
+    env = TimerEnv(image_size=32)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("seed", "seconds", "target"), [(0, "three", 3), (1, "2", 2), (2, "four", 4)]
+)
+def test_expert_waits_the_instructed_time(env, seed, seconds, target):
+    traj = expert_trajectory(env, seed, options={"instruction": instruction(seconds)})
+    last = traj.infos[-1]
+    assert last["success"] and last["pot_on_stove"] and last["pepper_in_pot"]
+    assert last["wait_target"] == target and abs(last["wait_s"] - target) <= 0.1 * target
+
+
+def _without_wait_steps(traj, n: int) -> list[np.ndarray]:
+    wait = [t for t, label in enumerate(traj.labels) if label == "wait"]
+    drop = set(wait[:n])
+    return [a for t, a in enumerate(traj.actions) if t not in drop]
+
+
+def _with_extra_wait_steps(traj, n: int) -> list[np.ndarray]:
+    t = traj.labels.index("wait")
+    return traj.actions[:t] + [traj.actions[t]] * n + traj.actions[t:]
+
+
+def test_leaving_the_wait_early_fails(env):
+    traj = expert_trajectory(env, 3)
+    last = replay_actions(env, 3, _without_wait_steps(traj, 15))[-1]  # 1 s too early
+    assert last["pepper_in_pot"] and last["left_wait"] and last["wait_early"]
+    assert not last["wait_ok"] and not last["success"]
+    assert abs(last["wait_s"] - 2.0) < 0.2
+
+
+def test_waiting_too_long_fails(env):
+    traj = expert_trajectory(env, 3)
+    last = replay_actions(env, 3, _with_extra_wait_steps(traj, 15))[-1]
+    assert last["pepper_in_pot"] and last["wait_late"] and not last["success"]
+
+
+def test_the_scene_is_static_during_the_wait(seen):
+    traj = expert_trajectory(seen, 4)
+    wait = [t for t, label in enumerate(traj.labels) if label == "wait"]
+    # the pot settles on the stove within 1 s (15 steps); from then on nothing changes
+    views = np.stack([features(traj.observations[t + 1]) for t in wait[15:]])
+    assert np.abs(views - views[0]).max() < 1e-6  # the same view early and at the end
+    assert np.abs(traj.actions[wait[15] + 1] - traj.actions[wait[-1]]).max() == 0.0
+    moves = np.stack(traj.actions[wait[-1] + 1 : wait[-1] + 8]) - traj.actions[wait[-1]]
+    assert np.abs(moves).max() > 0.05  # ... yet at the end the expert moves on
+
+
+def test_memoryless_replay_cannot_time(seen):
+    traj = expert_trajectory(seen, 5)
+    infos = MemorylessPolicy([traj]).rollout(seen, 5, max_steps=len(traj.actions) + 30)
+    last = infos[-1]
+    assert last["pot_on_stove"] and not last["success"]
+    assert not last["left_wait"]  # every wait step looks like the first one: it never moves on
