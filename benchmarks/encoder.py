@@ -10,8 +10,11 @@
 
 Writes ``benchmarks/results/encoder.json`` and prints a table.
 
-    python benchmarks/encoder.py            # about a minute on 2 cores
-    python benchmarks/encoder.py --repeats 3
+    python benchmarks/encoder.py                 # 1 and 2 threads, a few minutes on 2 cores
+    python benchmarks/encoder.py --threads 2 --repeats 3
+
+On a machine shared with other jobs, 2 threads can collapse (an OpenMP barrier waits for a
+descheduled thread); the 1-thread rows and the recorded load average show whether that happened.
 """
 
 from __future__ import annotations
@@ -42,19 +45,6 @@ def frames(batch: int, size: int) -> TensorDict:
     return td
 
 
-def median_time(fn, repeats: int, warmup: int = 3) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` runs, after ``warmup`` untimed runs (the
-    first calls of a new shape pay for oneDNN primitive creation and allocator growth)."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def counts(enc: ObservationEncoder) -> dict:
     total, trainable = enc.num_parameters()
     parts = {p: sum(x.numel() for x in getattr(enc, p).parameters()) for p in PARTS}
@@ -62,31 +52,49 @@ def counts(enc: ObservationEncoder) -> dict:
     return {"total": total, "trainable": trainable, "parts": parts}
 
 
-def inference_fps(enc: ObservationEncoder, batch: int, repeats: int) -> float:
+def inference(enc: ObservationEncoder, batch: int):
     td = frames(batch, enc.image_size)
-    with torch.inference_mode():
-        return batch / median_time(lambda: enc(td), repeats)
+
+    def run():
+        with torch.inference_mode():
+            enc(td)
+
+    return run
 
 
-def train_fps(enc: ObservationEncoder, batch: int, repeats: int) -> float:
+def train_step(enc: ObservationEncoder, batch: int):
     td = frames(batch, enc.image_size)
-    enc.train()
 
-    def step():
+    def run():
         enc.zero_grad(set_to_none=True)
         enc(td)[keys.Z].square().mean().backward()
 
-    fps = batch / median_time(step, repeats)
-    enc.eval()
-    return fps
+    return run
+
+
+def median_times(cases: list, repeats: int, warmup: int = 3) -> list[float]:
+    """Median wall time of each case's ``run()``. After ``warmup`` untimed calls of each (the
+    first calls of a shape pay for oneDNN primitives and allocator growth), the cases are timed
+    round-robin, one call each per round, so that a change of machine load hits all alike."""
+    for case in cases:
+        for _ in range(warmup):
+            case["run"]()
+    times: list[list[float]] = [[] for _ in cases]
+    for _ in range(repeats):
+        for case, ts in zip(cases, times, strict=True):
+            t0 = time.perf_counter()
+            case["run"]()
+            ts.append(time.perf_counter() - t0)
+    return [statistics.median(ts) for ts in times]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time"
+    )
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     load_before = os.getloadavg()
 
@@ -94,24 +102,30 @@ def main() -> None:
     uncached = ObservationEncoder.from_preset(
         "small", cameras=CAMERAS, state_dim=STATE_DIM, text_cache_size=0
     ).eval()
+    training = ObservationEncoder.from_preset("small", cameras=CAMERAS, state_dim=STATE_DIM)
     paper = ObservationEncoder.from_preset("paper", cameras=CAMERAS, state_dim=STATE_DIM).eval()
+    cases = [
+        {"preset": "small", "mode": "inference", "batch": 1, "run": inference(small, 1)},
+        {"preset": "small", "mode": "inference", "batch": 32, "run": inference(small, 32)},
+        {"preset": "small, no text cache", "mode": "inference", "batch": 1,
+         "run": inference(uncached, 1)},
+        {"preset": "small, no text cache", "mode": "inference", "batch": 32,
+         "run": inference(uncached, 32)},
+        {"preset": "small", "mode": "train step", "batch": 32, "run": train_step(training, 32)},
+        {"preset": "paper", "mode": "inference", "batch": 1, "run": inference(paper, 1)},
+    ]  # fmt: skip
 
     rows = []
-    for name, enc, batch, mode in [
-        ("small", small, 1, "inference"),
-        ("small", small, 32, "inference"),
-        ("small, no text cache", uncached, 1, "inference"),
-        ("small, no text cache", uncached, 32, "inference"),
-        ("small", small, 32, "train step"),
-        ("paper", paper, 1, "inference"),
-    ]:
-        repeats = args.repeats if name != "paper" else max(3, args.repeats // 3)
-        if mode == "train step":
-            fps = train_fps(enc, batch, max(3, repeats // 2))
-        else:
-            fps = inference_fps(enc, batch, repeats)
-        rows.append({"preset": name, "mode": mode, "batch": batch, "frames_per_s": fps})
-        print(f"{name:<22}{mode:<12}{batch:>6}{fps:>14.1f}", flush=True)
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for case, t in zip(cases, median_times(cases, args.repeats), strict=True):
+            row = {k: v for k, v in case.items() if k != "run"}
+            rows.append({**row, "threads": threads, "frames_per_s": case["batch"] / t})
+            print(
+                f"{case['preset']:<22}{case['mode']:<12}{case['batch']:>6}{threads:>8}"
+                f"{case['batch'] / t:>14.1f}",
+                flush=True,
+            )
 
     params = {"small": counts(small), "paper": counts(paper)}
     for name, c in params.items():
@@ -124,7 +138,7 @@ def main() -> None:
             "state_dim": STATE_DIM,
             "instruction": INSTRUCTION,
             "repeats": args.repeats,
-            "timing": "median wall time over repeats after 3 warm-up calls, CPU",
+            "timing": "median wall time over repeats (round-robin over cases) after 3 warm-up calls",
             "load_average_1_5_15min": {"before": load_before, "after": os.getloadavg()},
             "throughput": rows,
             "parameters": params,
@@ -134,5 +148,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    print(f"{'preset':<22}{'mode':<12}{'batch':>6}{'frames/s':>14}")
+    print(f"{'preset':<22}{'mode':<12}{'batch':>6}{'threads':>8}{'frames/s':>14}")
     main()
