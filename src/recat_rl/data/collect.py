@@ -22,6 +22,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -55,8 +56,8 @@ class CollectConfig:
     """task: count, timer, recall or pick_place"""
     episodes: int = 50
     """number of episodes to have in ``out`` at the end"""
-    out: str = "demos/count"
-    """dataset folder (created; resumed if it exists)"""
+    out: str | None = None
+    """dataset folder (created; resumed if it exists); default demos/<task>"""
     seed: int = 0
     """seed of attempt 0 (attempt a uses seed + a)"""
     image_size: int = 64
@@ -122,7 +123,7 @@ def collect(config: CollectConfig, on_episode: Callable[[int], None] | None = No
     if config.episodes < 1:
         raise ValueError(f"episodes: expected a positive int, got {config.episodes}")
     task = task_name(config.task)
-    root = Path(config.out)
+    root = Path(config.out or f"demos/{task}")
     root.mkdir(parents=True, exist_ok=True)
     options = _env_options(config)
     header = {"task": task, "options": options, "seed": config.seed}
@@ -180,7 +181,9 @@ def collect(config: CollectConfig, on_episode: Callable[[int], None] | None = No
 
 def main(argv: list[str]) -> int:
     """Entry point of ``recat-rl collect``."""
-    config = tyro.cli(CollectConfig, args=argv)
+    config = tyro.cli(CollectConfig, args=argv, prog="recat-rl collect")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # keep the progress bar readable
     indices = collect(config)
-    print(f"{len(indices)} episodes in {os.path.abspath(config.out)}")
+    out = config.out or f"demos/{task_name(config.task)}"
+    print(f"{len(indices)} episodes in {os.path.abspath(out)}")
     return 0

@@ -19,6 +19,17 @@ and updates its stage fields after each control step. The base class fixes the i
 With ``render_images=False`` the images are all zeros (same spaces), for fast state-only runs.
 ``reset(options={"instruction": ...})`` switches the instruction for one episode; other option
 keys are task layout overrides (documented per task) for constructed test cases.
+
+Examples:
+    >>> from recat_rl.envs.pick_place import PickPlaceEnv
+    >>> env = PickPlaceEnv(image_size=32)
+    >>> obs, info = env.reset(seed=0)
+    >>> obs["observation"]["image"]["wrist"].shape, obs["observation"]["proprio"].dtype
+    ((3, 32, 32), dtype('float32'))
+    >>> obs, reward, terminated, truncated, info = env.step(env.arm.commanded)
+    >>> reward, terminated, truncated, env.max_steps
+    (0.0, False, False, 150)
+    >>> env.close()
 """
 
 from __future__ import annotations
