@@ -446,6 +446,7 @@ def test_bad_arguments_name_themselves():
         ("conditioning.*'cross_attention'.*'none'", lambda: tiny("film")),
         ("tau_distribution", lambda: tiny(tau_distribution="gaussian")),
         ("num_heads.*d_model=32", lambda: tiny(num_heads=5)),
+        ("memory_dim", lambda: tiny(memory_dim=0)),
     ]
     for pattern, call in cases:
         with pytest.raises(ValueError, match=pattern):

@@ -239,11 +239,13 @@ class FlowMatchingDecoder(nn.Module):
                 f"tau_distribution: unknown {tau_distribution!r}; expected one of "
                 f"{list(TAU_DISTRIBUTIONS)}"
             )
+        memory_dim = cond_dim if memory_dim is None else memory_dim
         for name, value in (
             ("action_dim", action_dim),
             ("horizon", horizon),
             ("d_model", d_model),
             ("cond_dim", cond_dim),
+            ("memory_dim", memory_dim),
             ("num_blocks", num_blocks),
             ("num_heads", num_heads),
             ("ffn_mult", ffn_mult),
@@ -263,7 +265,7 @@ class FlowMatchingDecoder(nn.Module):
             )
         self.action_dim, self.horizon, self.d_model = action_dim, horizon, d_model
         self.cond_dim = cond_dim
-        self.memory_dim = cond_dim if memory_dim is None else memory_dim
+        self.memory_dim = memory_dim
         self.conditioning, self.memory_dropout = conditioning, memory_dropout
         self.tau_distribution, self.tau_alpha, self.tau_beta = tau_distribution, tau_alpha, tau_beta
 
