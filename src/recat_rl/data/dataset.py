@@ -21,12 +21,14 @@ import json
 import os
 from pathlib import Path
 
+from tensordict import TensorDict
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from torchrl.envs.transforms import NextStateReconstructor
 
-from recat_rl.data.episodes import finished_episodes, merged_storage
+from recat_rl.data.episodes import BUFFER, finished_episodes, merged_storage
 from recat_rl.data.stats import compute_stats, load_stats, save_stats
+from recat_rl.keys import ACTION, STATE
 
 EPISODE_KEY = "episode"
 CAMERAS = ("side", "wrist")
@@ -35,13 +37,14 @@ CAMERAS = ("side", "wrist")
 def dataset_stats(path: str | os.PathLike) -> dict:
     """Normalization statistics of a dataset folder (cached in ``stats.json``)."""
     path = Path(path)
-    storage = merged_storage(path)
+    merged_storage(path)  # (re)builds DIR/buffer if the episodes changed
     indices = finished_episodes(path)
     cache = path / "stats.json"
     tag = path / "stats_episodes.json"
     if cache.exists() and tag.exists() and json.loads(tag.read_text()) == indices:
         return load_stats(cache)
-    stats = compute_stats(storage._storage.select("action", ("observation", "state")))
+    data = TensorDict.load_memmap(path / BUFFER).select(ACTION, STATE)  # memory-mapped
+    stats = compute_stats(data)
     save_stats(stats, cache)
     tag.write_text(json.dumps(indices))
     return stats

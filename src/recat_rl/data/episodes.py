@@ -133,17 +133,16 @@ def merge_episodes(root: str | os.PathLike, indices: list[int]) -> Path:
     """Write the listed episodes back to back into ``DIR/buffer`` (atomically); return it."""
     if not indices:
         raise ValueError(f"indices: no finished episodes under {root}")
-    episodes = [read_episode(root, i) for i in indices]
-    total = sum(e.shape[0] for e in episodes)
+    lengths = [len(load_storage(episode_dir(root, i))) for i in indices]
     final = Path(root) / BUFFER
     tmp = Path(root) / f".tmp-{BUFFER}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    storage = LazyMemmapStorage(total, scratch_dir=tmp)
+    storage = LazyMemmapStorage(sum(lengths), scratch_dir=tmp)
     start = 0
-    for ep in episodes:
-        storage.set(torch.arange(start, start + ep.shape[0]), ep)
-        start += ep.shape[0]
+    for index, length in zip(indices, lengths, strict=True):  # one episode in memory at a time
+        storage.set(torch.arange(start, start + length), read_episode(root, index))
+        start += length
     storage.dumps(tmp)
     with open(tmp / "episodes.json", "w") as f:
         json.dump(indices, f)
