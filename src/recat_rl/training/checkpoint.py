@@ -1,0 +1,305 @@
+"""Training checkpoints on disk, written atomically, loaded with checks.
+
+Layout of a run folder ``RUN``::
+
+    RUN/checkpoints/step_<N>/model.safetensors   the model's state dict (safetensors)
+    RUN/checkpoints/step_<N>/ema.safetensors     the EMA weights, same keys (when EMA is on)
+    RUN/checkpoints/step_<N>/extra.safetensors   caller tensors, e.g. normalization stats (opt.)
+    RUN/checkpoints/step_<N>/config.json         the model config (rebuilds the model)
+    RUN/checkpoints/step_<N>/train_config.json   the resolved ``TrainConfig``
+    RUN/checkpoints/step_<N>/trainer_state.pt    step, optimizer, scheduler, RNG states, ...
+    RUN/checkpoints/latest                       text file: the name of the newest step folder
+
+Crash safety: a checkpoint is written into ``checkpoints/.tmp-step_<N>``, each file flushed
+and fsynced, then the folder is renamed to ``step_<N>`` (``os.replace``, atomic on POSIX), and
+only then ``latest`` is rewritten through a temporary file and ``os.replace``. A crash at any
+point leaves ``latest`` naming a complete checkpoint; ``.tmp-*`` leftovers are never read and
+are removed by the next save. ``latest`` is the only authority: a step folder it does not
+name (one renamed in just before a crash) is not picked up.
+
+``load_checkpoint`` checks every file and raises :class:`CheckpointError` naming the file and
+what is wrong (missing, truncated safetensors, bad JSON, unreadable state).
+
+Examples:
+    >>> import tempfile, torch
+    >>> run = tempfile.mkdtemp()
+    >>> path = save_checkpoint(run, 3, model_state={"w": torch.ones(2)}, model_config={"d": 2},
+    ...                        train_config={"steps": 3}, trainer_state={"step": 3})
+    >>> path.name, latest_checkpoint(run) == path
+    ('step_3', True)
+    >>> state_dict, config, trainer_state = load_checkpoint(run)
+    >>> state_dict["w"].tolist(), config, trainer_state["step"]
+    ([1.0, 1.0], {'d': 2}, 3)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+from safetensors.torch import load_file, save_file
+
+CHECKPOINTS = "checkpoints"
+LATEST = "latest"
+MODEL = "model.safetensors"
+EMA = "ema.safetensors"
+EXTRA = "extra.safetensors"
+CONFIG = "config.json"
+TRAIN_CONFIG = "train_config.json"
+STATE = "trainer_state.pt"
+PREFIX = "step_"
+TMP = ".tmp-"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, incomplete or corrupt; the message names the path."""
+
+
+class Checkpoint(NamedTuple):
+    """What ``load_checkpoint`` returns.
+
+    ``trainer_state`` is the saved ``trainer_state.pt`` dict (the caller's entries, ``"step"``,
+    ``"ema_on"``, ``"extra_on"``) plus ``"ema"`` (the EMA state dict
+    or ``None``), ``"extra_state"`` (dict of tensors or ``None``), ``"train_config"`` (dict)
+    and ``"path"`` (the step folder).
+    """
+
+    state_dict: dict[str, torch.Tensor]
+    config: dict
+    trainer_state: dict
+
+
+def write_json_atomic(path: str | os.PathLike, obj: object) -> None:
+    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f"{TMP}{path.name}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
+
+
+def _safetensors_dict(tensors: Mapping[str, torch.Tensor], name: str) -> dict[str, torch.Tensor]:
+    """Contiguous CPU tensors; tensors sharing storage (tied weights) are stored as copies."""
+    out = {}
+    seen = set()
+    for key, value in tensors.items():
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"{name}[{key!r}]: expected a tensor, got {type(value).__name__}")
+        value = value.detach().cpu().contiguous()
+        ptr = value.untyped_storage().data_ptr()
+        if ptr in seen:
+            value = value.clone()
+        seen.add(ptr)
+        out[key] = value
+    return out
+
+
+def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
+    """``run_dir/checkpoints/step_<step>``."""
+    return Path(run_dir) / CHECKPOINTS / f"{PREFIX}{step}"
+
+
+def _step_of(folder: Path) -> int | None:
+    suffix = folder.name[len(PREFIX) :]
+    return int(suffix) if folder.name.startswith(PREFIX) and suffix.isdigit() else None
+
+
+def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
+    """Complete (renamed-into-place) step folders under ``run_dir``, oldest first."""
+    root = Path(run_dir) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    folders = [p for p in root.iterdir() if p.is_dir() and _step_of(p) is not None]
+    return sorted(folders, key=_step_of)
+
+
+def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """The step folder named by ``run_dir/checkpoints/latest``; ``None`` if there is none yet.
+
+    A ``latest`` file that names a folder that does not exist raises :class:`CheckpointError`.
+    """
+    latest = Path(run_dir) / CHECKPOINTS / LATEST
+    if not latest.is_file():
+        return None
+    name = latest.read_text().strip()
+    folder = latest.parent / name
+    if _step_of(folder) is None or not folder.is_dir():
+        raise CheckpointError(f"{latest}: names {name!r}, which is not a checkpoint folder")
+    return folder
+
+
+def remove_partial(run_dir: str | os.PathLike) -> list[str]:
+    """Delete ``.tmp-*`` leftovers of an interrupted save; return their names."""
+    root = Path(run_dir) / CHECKPOINTS
+    names = sorted(p.name for p in root.glob(f"{TMP}*")) if root.is_dir() else []
+    for name in names:
+        path = root / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    return names
+
+
+def save_checkpoint(
+    run_dir: str | os.PathLike,
+    step: int,
+    *,
+    model_state: Mapping[str, torch.Tensor],
+    model_config: dict,
+    train_config: dict,
+    trainer_state: dict,
+    ema_state: Mapping[str, torch.Tensor] | None = None,
+    extra_state: Mapping[str, torch.Tensor] | None = None,
+    keep_last: int = 2,
+    before_publish: Callable[[Path], None] | None = None,
+) -> Path:
+    """Write checkpoint ``step`` atomically (module docstring), prune to ``keep_last``; return it.
+
+    ``before_publish(tmp_folder)`` is called once the temporary folder is complete and
+    fsynced, just before it is renamed into place: the hook through which tests crash or kill
+    a save at its most delicate point.
+    """
+    if keep_last < 1:
+        raise ValueError(f"keep_last: expected an integer >= 1, got {keep_last}")
+    root = Path(run_dir) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = checkpoint_dir(run_dir, step)
+    current = latest_checkpoint(run_dir)
+    if current is not None and current.name == final.name:
+        raise ValueError(f"step: {final} is the latest checkpoint; refusing to overwrite it")
+    remove_partial(run_dir)
+    tmp = root / f"{TMP}{final.name}"
+    tmp.mkdir()
+    trainer_state = {
+        **trainer_state,
+        "step": step,
+        "ema_on": ema_state is not None,
+        "extra_on": extra_state is not None,
+    }
+    save_file(_safetensors_dict(model_state, "model_state"), tmp / MODEL)
+    if ema_state is not None:
+        save_file(_safetensors_dict(ema_state, "ema_state"), tmp / EMA)
+    if extra_state is not None:
+        save_file(_safetensors_dict(extra_state, "extra_state"), tmp / EXTRA)
+    torch.save(trainer_state, tmp / STATE)
+    for name in (MODEL, EMA, EXTRA, STATE):
+        if (tmp / name).exists():
+            _fsync_file(tmp / name)
+    write_json_atomic(tmp / CONFIG, model_config)
+    write_json_atomic(tmp / TRAIN_CONFIG, train_config)
+    _fsync_dir(tmp)
+    if before_publish is not None:
+        before_publish(tmp)
+    if final.exists():  # renamed in by a run that crashed before updating `latest`
+        stale = root / f"{TMP}old-{final.name}"
+        os.replace(final, stale)
+        shutil.rmtree(stale)
+    os.replace(tmp, final)
+    _fsync_dir(root)
+    latest = root / LATEST
+    tmp_latest = root / f"{TMP}{LATEST}"
+    with open(tmp_latest, "w") as f:
+        f.write(final.name + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp_latest, latest)
+    _fsync_dir(root)
+    for old in list_checkpoints(run_dir)[:-keep_last]:
+        if old != final:
+            shutil.rmtree(old)
+    return final
+
+
+def _resolve(path: Path) -> Path:
+    """The step folder meant by ``path``: itself, or the latest one of a run folder."""
+    if (path / MODEL).exists() or _step_of(path) is not None:
+        return path
+    run_dir = path.parent if path.name == CHECKPOINTS else path
+    if (run_dir / CHECKPOINTS).is_dir():
+        folder = latest_checkpoint(run_dir)
+        if folder is None:
+            raise CheckpointError(
+                f"{run_dir / CHECKPOINTS / LATEST}: missing (no checkpoint was completed)"
+            )
+        return folder
+    if not path.exists():
+        raise CheckpointError(f"{path}: does not exist")
+    raise CheckpointError(
+        f"{path}: not a checkpoint (expected a step folder holding {MODEL}, "
+        f"or a run folder holding {CHECKPOINTS}/{LATEST})"
+    )
+
+
+def _require(path: Path) -> Path:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing (checkpoint incomplete)")
+    return path
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    _require(path)
+    try:
+        return load_file(path)
+    except Exception as err:
+        raise CheckpointError(f"{path}: not a readable safetensors file ({err})") from err
+
+
+def _load_json(path: Path) -> object:
+    try:
+        with open(_require(path)) as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: invalid JSON ({err})") from err
+
+
+def load_checkpoint(path_or_run_dir: str | os.PathLike) -> Checkpoint:
+    """Load a step folder, or the latest checkpoint of a run folder, checking every file.
+
+    Returns ``(state_dict, config, trainer_state)`` (:class:`Checkpoint`); raises
+    :class:`CheckpointError` naming the file that is missing or corrupt.
+    """
+    folder = _resolve(Path(path_or_run_dir))
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder}: checkpoint folder does not exist")
+    state_dict = _load_tensors(folder / MODEL)
+    config = _load_json(folder / CONFIG)
+    train_config = _load_json(folder / TRAIN_CONFIG)
+    state_path = _require(folder / STATE)
+    try:
+        trainer_state = torch.load(state_path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise CheckpointError(f"{state_path}: unreadable trainer state ({err})") from err
+    if not isinstance(trainer_state, dict) or "step" not in trainer_state:
+        raise CheckpointError(f"{state_path}: expected a dict with a 'step' entry")
+    if trainer_state["step"] != _step_of(folder):
+        raise CheckpointError(
+            f"{state_path}: holds step {trainer_state['step']}, but the folder is {folder.name}"
+        )
+    trainer_state["ema"] = _load_tensors(folder / EMA) if trainer_state.get("ema_on") else None
+    has_extra = trainer_state.get("extra_on")
+    trainer_state["extra_state"] = _load_tensors(folder / EXTRA) if has_extra else None
+    trainer_state["train_config"] = train_config
+    trainer_state["path"] = str(folder)
+    return Checkpoint(state_dict, config, trainer_state)
