@@ -1,0 +1,319 @@
+"""Aggregation of evaluation episodes, ``eval_info.json`` and the paper's Markdown tables.
+
+:func:`aggregate` turns a list of :class:`~recat_rl.evaluation.rollout.EpisodeResult` (one or
+more tasks) into one block (the ``"aggregated"`` block of ``eval_info.json``):
+
+- ``confidence``: the level of every interval (0.95);
+- ``tasks[<task>]``: ``episodes``, ``successes``, ``success_rate``, ``success_ci``
+  (``[low, high]`` Wilson interval), ``stages`` (``{column: {"label", "count", "rate"}}`` in
+  the order of the paper's stage-wise table, see :mod:`recat_rl.evaluation.stages`),
+  ``mean_length`` (steps), ``sparc`` (mean over the episodes where it is defined, or ``None``)
+  and ``latency`` (as ``latency`` below, over this task's steps);
+- ``average``: ``success_rate`` (the mean of the tasks' success rates, the paper's "Avg."),
+  ``tasks``, ``episodes``, ``successes``, ``pooled_success_rate`` and ``pooled_success_ci``
+  (all episodes pooled: the paper's "8.3% (95% Wilson CI [3.6%, 18.1%])" for 5 of 60);
+- ``latency``: :func:`~recat_rl.evaluation.metrics.latency_stats` of the policy-call time of
+  every step of every episode (``median_ms``, ``p95_ms``, ``mean_ms``, ``rate_hz``, ``calls``;
+  a batched call counts once for each episode it served);
+- ``peak_memory``: ``{"megabytes", "kind"}``, the largest high-water mark of the episodes
+  (``kind`` ``"rss"`` on CPU, ``"cuda"`` on GPU);
+- ``parameters``: ``{"total", "trainable"}`` from ``policy.num_parameters()`` (else counted from
+  an ``nn.Module`` policy's parameters), ``None`` without a policy;
+- ``sparc``: ``{"mean", "episodes"}`` the mean joint SPARC over the episodes where it is defined.
+
+``eval_info.json`` (:func:`write_eval_info`, written atomically: temp file + ``os.replace``)::
+
+    {"schema_version": 1,
+     "per_episode": [{"task", "episode", "seed", "success", "stages": {...}, "length",
+                      "terminated", "truncated", "sparc", "instruction", "latency_median_ms",
+                      "latency_p95_ms", "peak_memory_mb", "memory_kind", "video"}, ...],
+     "aggregated": {... the block above ...}}
+
+Non-finite numbers (an undefined SPARC) are written as ``null``.
+
+Examples:
+    >>> from recat_rl.evaluation.rollout import EpisodeResult
+    >>> def episode(i, ok):
+    ...     return EpisodeResult("recall", i, i, ok, {"on_plate": True, "returned": True,
+    ...         "return_error": 0.01, "returned_right": ok, "returned_wrong": not ok},
+    ...         100, True, False, -3.0, "put the sponge ...", 400.0, "rss", [0.01] * 100)
+    >>> agg = aggregate([episode(0, True), episode(1, False)])
+    >>> agg["tasks"]["recall"]["stages"]["returned_wrong"]
+    {'label': 'returned to wrong position', 'count': 1, 'rate': 0.5}
+    >>> print(markdown_table({"expert": agg}).splitlines()[2])
+    | expert | 100 | 50 | 50 | 50 |
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from torch import nn
+
+from recat_rl.evaluation.media import plot_stages, write_video
+from recat_rl.evaluation.metrics import latency_stats, wilson_interval
+from recat_rl.evaluation.rollout import EpisodeResult
+from recat_rl.evaluation.stages import TASK_LABELS, check_methods, stage_columns, task_columns
+
+SCHEMA_VERSION = 1
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "aggregate",
+    "markdown_table",
+    "plot_stages",
+    "summary_table",
+    "write_eval_info",
+    "write_video",
+]
+
+
+def _parameters(policy: Any) -> dict[str, int] | None:
+    if policy is None:
+        return None
+    if callable(getattr(policy, "num_parameters", None)):
+        total, trainable = policy.num_parameters()
+    elif isinstance(policy, nn.Module):
+        params = list(policy.parameters())
+        total = sum(p.numel() for p in params)
+        trainable = sum(p.numel() for p in params if p.requires_grad)
+    else:
+        return None
+    return {"total": int(total), "trainable": int(trainable)}
+
+
+def _sparc(episodes: Sequence[EpisodeResult]) -> tuple[float | None, int]:
+    values = [e.sparc for e in episodes if math.isfinite(e.sparc)]
+    return (float(np.mean(values)) if values else None), len(values)
+
+
+def _latency(episodes: Sequence[EpisodeResult]) -> dict[str, float] | None:
+    seconds = [s for e in episodes for s in e.latency_s]
+    return latency_stats(seconds) if seconds else None
+
+
+def _task_block(task: str, episodes: list[EpisodeResult], confidence: float) -> dict[str, Any]:
+    n = len(episodes)
+    k = sum(e.success for e in episodes)
+    columns = stage_columns(task, [e.stages for e in episodes])
+    stages = {}
+    for column in columns:
+        count = sum(column.counts(e.stages, e.success) for e in episodes)
+        stages[column.key] = {"label": column.label, "count": count, "rate": count / n}
+    return {
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n,
+        "success_ci": list(wilson_interval(k, n, confidence)),
+        "stages": stages,
+        "mean_length": float(np.mean([e.length for e in episodes])),
+        "sparc": _sparc(episodes)[0],
+        "latency": _latency(episodes),
+    }
+
+
+def aggregate(
+    results: Sequence[EpisodeResult], *, policy: Any = None, confidence: float = 0.95
+) -> dict[str, Any]:
+    """The aggregated block of a list of episodes (see the module docstring for its keys)."""
+    if not results or not all(isinstance(r, EpisodeResult) for r in results):
+        raise ValueError("results: expected a non-empty list of EpisodeResult")
+    by_task: dict[str, list[EpisodeResult]] = {}
+    for r in results:
+        by_task.setdefault(r.task, []).append(r)
+    tasks = {t: _task_block(t, eps, confidence) for t, eps in by_task.items()}
+    n, k = len(results), sum(r.success for r in results)
+    mean_sparc, sparc_count = _sparc(results)
+    peak = max(results, key=lambda r: r.peak_memory_mb)
+    return {
+        "confidence": confidence,
+        "tasks": tasks,
+        "average": {
+            "success_rate": float(np.mean([t["success_rate"] for t in tasks.values()])),
+            "tasks": len(tasks),
+            "episodes": n,
+            "successes": k,
+            "pooled_success_rate": k / n,
+            "pooled_success_ci": list(wilson_interval(k, n, confidence)),
+        },
+        "latency": _latency(results),
+        "peak_memory": {"megabytes": peak.peak_memory_mb, "kind": peak.memory_kind},
+        "parameters": _parameters(policy),
+        "sparc": {"mean": mean_sparc, "episodes": sparc_count},
+    }
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _episode_entry(r: EpisodeResult) -> dict[str, Any]:
+    latency = latency_stats(r.latency_s) if r.latency_s else None
+    return {
+        "task": r.task,
+        "episode": r.episode,
+        "seed": r.seed,
+        "success": r.success,
+        "stages": dict(r.stages),
+        "length": r.length,
+        "terminated": r.terminated,
+        "truncated": r.truncated,
+        "sparc": r.sparc,
+        "instruction": r.instruction,
+        "latency_median_ms": None if latency is None else latency["median_ms"],
+        "latency_p95_ms": None if latency is None else latency["p95_ms"],
+        "peak_memory_mb": r.peak_memory_mb,
+        "memory_kind": r.memory_kind,
+        "video": r.video,
+    }
+
+
+def write_eval_info(
+    path: str | os.PathLike, results: Sequence[EpisodeResult], aggregated: Mapping[str, Any]
+) -> Path:
+    """Write ``eval_info.json`` (schema in the module docstring) atomically; return its path."""
+    path = Path(path)
+    payload = {
+        "schema_version": SCHEMA_VERSION,
+        "per_episode": [_episode_entry(r) for r in results],
+        "aggregated": aggregated,
+    }
+    text = json.dumps(_finite(payload), indent=2, allow_nan=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _pct(rate: float) -> str:
+    return f"{100 * rate:.1f}".rstrip("0").rstrip(".")
+
+
+def markdown_table(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str:
+    """The paper's stage-wise table (``tab:steps``) in Markdown.
+
+    Rows are methods; for each task (in order of first appearance) its stage columns, the last
+    being success, as ``<task>: <column>`` headers; the last column is ``Avg.``, the mean of the
+    method's task success rates. Values are % of the task's rollouts; ``--`` marks a task or
+    column a method was not evaluated on. A note line under the table gives the rollouts.
+    """
+    columns = task_columns(aggregated_by_method)
+    header = ["Method"]
+    for task, cols in columns.items():
+        header += [f"{TASK_LABELS.get(task, task)}: {label}" for _, label in cols]
+    header.append("Avg.")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for method, agg in aggregated_by_method.items():
+        cells = [method]
+        for task, cols in columns.items():
+            stages = agg["tasks"].get(task, {}).get("stages", {})
+            cells += [_pct(stages[k]["rate"]) if k in stages else "--" for k, _ in cols]
+        cells.append(_pct(agg["average"]["success_rate"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    rollouts = ", ".join(
+        f"{method}: " + ", ".join(f"{t} {b['episodes']}" for t, b in agg["tasks"].items())
+        for method, agg in aggregated_by_method.items()
+    )
+    lines.append("")
+    lines.append(f"Values: % of rollouts per task (rollouts: {rollouts}). Avg.: mean task success.")
+    return "\n".join(lines)
+
+
+def _ci(block: Mapping[str, Any], rate: str, ci: str) -> str:
+    low, high = block[ci]
+    return f"{_pct(block[rate])}% [{_pct(low)}, {_pct(high)}]"
+
+
+def summary_table(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str:
+    """The paper's compute table (``tab:compute``) plus success with Wilson intervals.
+
+    Rows: success per task and pooled (``rate% [low, high]``), total / trainable parameters,
+    peak memory, latency (median and p95) / rate, SPARC; one column per method.
+
+    Examples:
+        >>> agg = {"tasks": {}, "average": {"pooled_success_rate": 0.5,
+        ...        "pooled_success_ci": [0.2, 0.8]}, "parameters": None, "peak_memory":
+        ...        {"megabytes": 512.0, "kind": "rss"}, "latency": None, "sparc": {"mean": None}}
+        >>> print(summary_table({"m": agg}).splitlines()[2])
+        | success (all tasks pooled) | 50% [20, 80] |
+    """
+    check_methods(aggregated_by_method)
+    methods = list(aggregated_by_method)
+    tasks = list(task_columns(aggregated_by_method))
+    rows: list[tuple[str, list[str]]] = []
+    for task in tasks:
+        cells = []
+        for m in methods:
+            block = aggregated_by_method[m]["tasks"].get(task)
+            cells.append("--" if block is None else _ci(block, "success_rate", "success_ci"))
+        rows.append((f"success {TASK_LABELS.get(task, task)}", cells))
+    aggs = [aggregated_by_method[m] for m in methods]
+    rows.append(
+        (
+            "success (all tasks pooled)",
+            [_ci(a["average"], "pooled_success_rate", "pooled_success_ci") for a in aggs],
+        )
+    )
+    rows.append(
+        (
+            "total / trainable parameters",
+            [
+                "--"
+                if a["parameters"] is None
+                else f"{a['parameters']['total'] / 1e6:.2f}M / "
+                f"{a['parameters']['trainable'] / 1e6:.2f}M"
+                for a in aggs
+            ],
+        )
+    )
+    rows.append(
+        (
+            "peak memory",
+            [
+                f"{a['peak_memory']['megabytes'] / 1024:.2f} GiB ({a['peak_memory']['kind']})"
+                for a in aggs
+            ],
+        )
+    )
+    rows.append(
+        (
+            "latency median (p95) / rate",
+            [
+                "--"
+                if a["latency"] is None
+                else f"{a['latency']['median_ms']:.1f} ms ({a['latency']['p95_ms']:.1f} ms) / "
+                f"{a['latency']['rate_hz']:.1f} Hz"
+                for a in aggs
+            ],
+        )
+    )
+    rows.append(
+        (
+            "SPARC (higher is smoother)",
+            ["--" if a["sparc"]["mean"] is None else f"{a['sparc']['mean']:.2f}" for a in aggs],
+        )
+    )
+    lines = ["| Metric | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
+    lines += ["| " + " | ".join([name, *cells]) + " |" for name, cells in rows]
+    return "\n".join(lines)
