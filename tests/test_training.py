@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -297,6 +298,11 @@ def test_bad_input(tmp_path):
         Trainer(model, lambda td: td["y"].mean(), batches, cfg).fit()
     with pytest.raises(ValueError, match="outside model"):
         Trainer(model, nn.Linear(1, 1), batches, cfg)
+    with pytest.raises(FloatingPointError, match="step 1: gradient norm is nan"):
+        Trainer(model, lambda td: model(td["x"]).mean() * math.nan, batches, cfg).fit()
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            Trainer(model, lambda td: model(td["x"]).mean(), batches, replace(cfg, device="cuda"))
     with pytest.raises(ValueError, match="warmup_steps: expected at most steps=2"):
         TrainConfig(steps=2, warmup_steps=3)
     with pytest.raises(ValueError, match="ema_decay"):

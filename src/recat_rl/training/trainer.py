@@ -129,8 +129,13 @@ class Trainer:
         self.config = config.resolved()
         self.info = distributed.DistInfo.from_env()
         self.device = torch.device(self.config.device)
-        if self.device.type == "cuda" and self.device.index is None:
-            self.device = torch.device("cuda", self.info.local_rank)
+        if self.device.type == "cuda":
+            if not torch.cuda.is_available():
+                raise ValueError(
+                    f"device: {self.config.device!r} asked for, but CUDA is not available"
+                )
+            if self.device.index is None:
+                self.device = torch.device("cuda", self.info.local_rank)
         self.out_dir = Path(self.config.out_dir)
         self.model = model.to(self.device)
         self.batches = batches
