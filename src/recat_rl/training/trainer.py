@@ -51,6 +51,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torchrl.record.loggers import Logger
+from tqdm import tqdm
 
 from recat_rl.training import distributed
 from recat_rl.training.checkpoint import (
@@ -190,7 +192,7 @@ class Trainer:
         """Train up to ``config.steps``; return the last logged scalars and the checkpoint path.
 
         Returns a dict with ``step``, ``loss``, ``lr``, ``grad_norm``, ``steps_per_s``,
-        ``checkpoint`` (path of the last checkpoint) and ``seconds`` (wall time of this call).
+        ``checkpoint`` (path of the last checkpoint) and ``seconds`` (wall time of the loop).
         """
         created = False
         try:
@@ -200,34 +202,53 @@ class Trainer:
             distributed.shutdown(created)
 
     def _fit(self, resume: bool) -> dict:
-        cfg, info = self.config, self.info
-        existing = latest_checkpoint(self.out_dir)
+        logger = self._start(resume)
+        runner = self._loss_model
+        if self.info.distributed:
+            runner = distributed.wrap_ddp(self._loss_model, self.device)
+        self.model.train()
+        bar = progress_bar(self.config.steps, self.step, progress_enabled(self.info.is_main))
+        try:
+            summary = self._loop(runner, logger, bar)
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
+        distributed.barrier(self.info)
+        if summary["checkpoint"] is None:
+            latest = latest_checkpoint(self.out_dir)
+            summary["checkpoint"] = None if latest is None else str(latest)
+        return summary
+
+    def _start(self, resume: bool) -> Logger | None:
+        """Restore or seed the state; on rank 0 write the resolved config and open the logger."""
+        cfg = self.config
         if resume:
             self._resume()
         else:
+            existing = latest_checkpoint(self.out_dir)
             if existing is not None:
                 raise ValueError(
                     f"out_dir: {self.out_dir} already holds checkpoint {existing}; pass "
                     "resume=True to continue it, or choose a new out_dir"
                 )
-            self.generator = seed_all(cfg.seed + info.rank)
+            self.generator = seed_all(cfg.seed + self.info.rank)
             self.step = 0
-        logger = None
-        if info.is_main:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.out_dir / TRAIN_CONFIG, cfg.to_dict())
-            if cfg.logger == "csv":
-                trim_csv(self.out_dir, self.step)
-            logger = make_logger(cfg.logger, self.out_dir)
-            if logger is not None and not resume:
-                logger.log_hparams(cfg.to_dict())
-        runner = self._loss_model
-        if info.distributed:
-            runner = distributed.wrap_ddp(self._loss_model, self.device)
-        self.model.train()
-        summary = {"step": self.step, "loss": None, "lr": None, "grad_norm": None}
-        summary["steps_per_s"], summary["checkpoint"] = None, None
-        bar = progress_bar(cfg.steps, self.step, progress_enabled(info.is_main))
+        if not self.info.is_main:
+            return None
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.out_dir / TRAIN_CONFIG, cfg.to_dict())
+        if cfg.logger == "csv":
+            trim_csv(self.out_dir, self.step)
+        logger = make_logger(cfg.logger, self.out_dir)
+        if logger is not None and not resume:
+            logger.log_hparams(cfg.to_dict())
+        return logger
+
+    def _loop(self, runner: nn.Module, logger: Logger | None, bar: tqdm) -> dict:
+        cfg, info = self.config, self.info
+        summary = dict.fromkeys(("loss", "lr", "grad_norm", "steps_per_s", "checkpoint"))
+        summary["step"] = self.step
         start = window_start = time.perf_counter()
         window_loss, window_steps = torch.zeros((), device=self.device), 0
         while self.step < cfg.steps:
@@ -254,13 +275,6 @@ class Trainer:
                 window_loss, window_steps, window_start = window_loss.zero_(), 0, now
             if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
                 summary["checkpoint"] = self._save()
-        bar.close()
-        if logger is not None:
-            logger.close()
-        distributed.barrier(info)
-        if summary["checkpoint"] is None:
-            latest = latest_checkpoint(self.out_dir)
-            summary["checkpoint"] = None if latest is None else str(latest)
         summary["seconds"] = time.perf_counter() - start
         return summary
 
