@@ -40,13 +40,17 @@ def light_panda_urdf() -> str:
     )
     text = text.replace("package://", _PANDA_DIR + "/")
 
-    # Colour each visual: dark hand and fingers, white arm links.
+    # Colour each visual (URDF material names are global, so each gets its own name): dark hand
+    # and fingers, white arm links.
+    count = iter(range(1000))
+
     def colour(match: re.Match) -> str:
         block = re.sub(r"<material[^>]*/>", "", match.group(0))
         block = re.sub(r"<material[^>]*>.*?</material>", "", block, flags=re.S)
         rgba = _GREY if ("hand" in block or "finger" in block) else _WHITE
+        name = f"recat_{next(count)}"
         return block.replace(
-            "</visual>", f'<material name="c"><color rgba="{rgba}"/></material></visual>'
+            "</visual>", f'<material name="{name}"><color rgba="{rgba}"/></material></visual>'
         )
 
     text = re.sub(r"<visual>.*?</visual>", colour, text, flags=re.S)

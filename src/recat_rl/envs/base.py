@@ -156,8 +156,8 @@ class PandaTaskEnv(gym.Env):
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / SIM_HZ, physicsClientId=c)
-        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
-        p.createMultiBody(0, plane, physicsClientId=c)
+        # the table top (z = 0) is the floor of the scene (no ground plane: its default checker
+        # texture would z-fight with the table in the images)
         add_box(c, (0.6, 0.7, 0.005), (0.45, 0.0, -0.005), (0.55, 0.45, 0.35, 1.0))
         self.arm = Panda(c)
         self.arm.reset(HOME, MAX_WIDTH)

@@ -22,7 +22,7 @@ import pybullet as p
 from recat_rl.envs.robot import HAND_LINK, Panda
 
 CAMERAS = ("side", "wrist")
-SIDE_EYE = (0.55, -0.95, 0.75)
+SIDE_EYE = (0.55, -0.7, 0.55)
 SIDE_TARGET = (0.5, 0.0, 0.05)
 
 
@@ -44,7 +44,7 @@ def _render(client: int, size: int, view: list[float], fov: float, near: float) 
 def side_image(client: int, size: int) -> np.ndarray:
     """The fixed side camera, uint8 ``[3, size, size]``."""
     view = p.computeViewMatrix(SIDE_EYE, SIDE_TARGET, (0, 0, 1), physicsClientId=client)
-    return _render(client, size, view, fov=55.0, near=0.05)
+    return _render(client, size, view, fov=60.0, near=0.05)
 
 
 def wrist_image(client: int, arm: Panda, size: int) -> np.ndarray:

@@ -17,14 +17,16 @@ __all__ = ["PLANS"]
 def count_plan(env: count.CountEnv, plan: Planner) -> None:
     """N scoop cycles (source -> pot, decision pose over the pot), scoop down, flower to pot."""
     tip = count.TOOL_HALF[2]  # the scoop's centre sits at the grasp point
+    # Every cycle leaves the source and the pot higher (HOVER + 0.04) than it arrives (HOVER):
+    # the view after a dip or a dump then differs from the view before it, and the only repeated
+    # view with different next moves is the decision pose over the pot (after scoop k or N).
     for _ in range(env.count_target):
         plan.new_cycle()
         plan.go(*env.source_xy, HOVER, CLOSED, 18)
         plan.go(*env.source_xy, count.SOURCE_TOP + 0.015 + tip, CLOSED, 10)
-        plan.go(*env.source_xy, HOVER, CLOSED, 10)
+        plan.go(*env.source_xy, HOVER + 0.04, CLOSED, 10)
         plan.go(*env.pot_xy, HOVER, CLOSED, 18)
         plan.go(*env.pot_xy, count.POT_HEIGHT + 0.03 + tip, CLOSED, 8)
-        # the decision pose (above the pre-dump pose): the same after every scoop
         plan.go(*env.pot_xy, HOVER + 0.04, CLOSED, 10, label="decision")
     plan.new_cycle()
     plan.place(env.pad_xy, 0.008 + tip + 0.008)
@@ -57,7 +59,10 @@ def recall_plan(env: recall.RecallEnv, plan: Planner) -> None:
     plate_z = recall.PLATE_HEIGHT + z + 0.004
     plan.place(env.plate_xy, plate_z)
     # lifting it off the plate (higher than on the way in): the same view whatever the start
-    plan.pick(env.plate_xy, plate_z, lift_label="decision", lift=HOVER + 0.04)
+    # (grasping it where it rests, 4 mm below the release height, so that the view differs
+    # from the one right after the release)
+    rest_z = recall.PLATE_HEIGHT + z
+    plan.pick(env.plate_xy, rest_z, lift_label="decision", lift=HOVER + 0.04)
     # arrive higher than the first lift off the start, so that the two views differ
     plan.place(env.start_xy, z + 0.004, approach=HOVER + 0.04)
     plan.go(*env.start_xy, HOVER, OPEN, 4)

@@ -99,10 +99,12 @@ class Panda:
         return np.append(self.joints(), self.width()).astype(np.float32)
 
     def grasp_point(self) -> np.ndarray:
-        return np.array(p.getLinkState(self.body, GRASP_LINK, physicsClientId=self.client)[4])
+        return np.asarray(self.link_pose(GRASP_LINK)[0])
 
     def link_pose(self, link: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        state = p.getLinkState(self.body, link, physicsClientId=self.client)
+        state = p.getLinkState(
+            self.body, link, computeForwardKinematics=1, physicsClientId=self.client
+        )
         return state[4], state[5]
 
     # -- control -----------------------------------------------------------------------------
@@ -136,10 +138,19 @@ class Panda:
         )
 
     def sync(self) -> None:
-        """Set the joints to the integrated positions (undoing any drift of a physics step)."""
+        """Set the joints to the integrated positions (undoing any drift of a physics step).
+
+        A held object is set to its held pose, at rest: it moves rigidly with the hand, so that
+        what the cameras see is a function of the joints and the free objects only.
+        """
         positions = [*self._q.tolist(), self._half, self._half]
         for j, v, dv in zip(ARM_JOINTS + FINGER_JOINTS, positions, self._velocity, strict=True):
             p.resetJointState(self.body, j, v, dv, physicsClientId=self.client)
+        if self.held is not None:
+            pos, orn = self._held_pose()
+            c = self.client
+            p.resetBasePositionAndOrientation(self.held, pos, orn, physicsClientId=c)
+            p.resetBaseVelocity(self.held, (0, 0, 0), (0, 0, 0), physicsClientId=c)
 
     # -- grasping ----------------------------------------------------------------------------
     def make_graspable(self, body: int, grasp_width: float) -> None:
