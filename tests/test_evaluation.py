@@ -156,12 +156,14 @@ class StepCounter(TensorDictModuleBase):
         self.in_keys = [("observation", "state"), "steps"]
         self.out_keys = ["action", ("next", "steps")]
         self.seen: list[list[float]] = []
+        self.shapes: list[torch.Size] = []
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         return TensorDictPrimer({"steps": Unbounded((1,))}, expand_specs=True)
 
     def forward(self, td):
         self.seen.append(td["steps"].reshape(-1).tolist())
+        self.shapes.append(td.batch_size)
         td["action"] = td["observation", "state"].clone()
         td["next", "steps"] = td["steps"] + 1
         return td
@@ -195,6 +197,16 @@ def test_parallel_rollouts_partial_resets_primers_and_frames():
     single.close()
     assert np.array_equal(results[2].frames[0], first)
     assert not np.array_equal(results[0].frames[0], results[1].frames[0])
+
+
+def test_single_env_policy_sees_one_row_and_its_primer_resets():
+    policy = StepCounter()
+    results = run_episodes(
+        policy, "pick_place", episodes=2, num_envs=1, max_steps=3, env_options=FAST
+    )
+    assert [(r.seed, r.length) for r in results] == [(0, 3), (1, 3)]
+    assert policy.shapes == [torch.Size([1])] * 6
+    assert [row[0] for row in policy.seen] == [0, 1, 2, 0, 1, 2]
 
 
 def test_random_policy_is_seeded_and_leaves_the_global_rng_alone():

@@ -10,7 +10,8 @@
   seed (``_reset`` mask + per-worker ``seed`` reset kwargs) while the others go on, and a
   sub-env with no episode left is no longer stepped (``_step`` mask).
 - The policy runs in sequential mode (``set_recurrent_mode(False)``), in eval mode, under
-  ``torch.no_grad()``, on its own device (the tensordict moves there and back); the torch RNG
+  ``torch.no_grad()``, on its own device (the tensordict moves there and back), and always
+  sees a batch of ``[W]`` rows (a single env's tensordict is unsqueezed to ``[1]``); the torch RNG
   is seeded with ``seed`` inside a forked RNG state (the caller's RNG is left as it was) and
   ``policy.seed(seed)`` is called when the policy has it. With the same arguments a run gives
   the same results; a stochastic policy's noise is drawn for the whole batch, so an episode's
@@ -285,12 +286,15 @@ def _roll(
         sync = device.type == "cuda"
         if sync:
             torch.cuda.synchronize(device)
+        feed = td if batched else td.unsqueeze(0)
+        feed = feed.to(device) if device.type != "cpu" else feed
         tic = time.perf_counter()
-        out = policy(td.to(device) if device.type != "cpu" else td)
+        out = policy(feed)
         if sync:
             torch.cuda.synchronize(device)
         latency = time.perf_counter() - tic
-        td = out.to("cpu") if device.type != "cpu" else out
+        out = out.to("cpu") if device.type != "cpu" else out
+        td = out if batched else out.squeeze(0)
         if batched:
             td.set("_step", active)
         td = env.step(td)
