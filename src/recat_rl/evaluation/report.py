@@ -195,6 +195,7 @@ def write_eval_info(
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the report is for everyone to read
         with os.fdopen(fd, "w") as f:
             f.write(text + "\n")
             f.flush()
