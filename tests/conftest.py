@@ -19,8 +19,6 @@ def _seed():
 
 
 def pytest_configure(config):
-    # two xdist workers on two cores: one torch thread each, no oversubscription
-    import os
-
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        torch.set_num_threads(1)
+    # the tests run small tensors, where intra-op threads cost more than they give (and two
+    # xdist workers share two cores): one torch thread per test process
+    torch.set_num_threads(1)

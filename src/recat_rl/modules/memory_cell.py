@@ -195,7 +195,7 @@ class MemoryCell(TensorDictModuleBase):
         for key, mkey in self._mixer_keys.items():
             out[("next", *key)] = new[mkey]
         for k, v in out.items():
-            td.set(k, v.reshape(*td.shape, *v.shape[1:]))
+            td.set(k, v.reshape(td.shape + v.shape[1:]))
         return td
 
     def _forward_recurrent(self, td: TensorDictBase) -> TensorDictBase:
@@ -221,7 +221,7 @@ class MemoryCell(TensorDictModuleBase):
             grid[:, -1] = f
             out[("next", *key)] = grid
         for k, v in out.items():
-            td.set(k, v.reshape(*td.shape, *v.shape[2:]))
+            td.set(k, v.reshape(td.shape + v.shape[2:]))
         return td
 
 

@@ -1,0 +1,160 @@
+"""``ChunkedActionQueue``: replan action chunks only for the rows whose queue is empty.
+
+Per row and control step (DESIGN.md, "Policy step semantics"):
+
+* if the row starts an episode (``is_init``) or has executed ``k`` actions of its chunk, the
+  decoder samples a new chunk ``A [K, d_a]`` from ``(z_t, m_t)`` (N Euler steps of the flow,
+  noise from the policy's seedable generator), un-normalized with the dataset statistics;
+* the row emits ``action = A[position]`` and advances ``position``.
+
+State (per row, under ``("recat", "queue")``): ``"chunk" [K, d_a]`` the chunk being executed,
+``"position" []`` the index of the next action to emit (``k`` means "empty"). The module writes
+``"action"``, ``("vla_action", "chunk")`` (the chunk being executed, for every row),
+``("recat", "queue", "replanned")`` (bool: this row sampled a new chunk at this step) and the
+updated state under ``"next"``.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from recat_rl.nn.decoder import FlowMatchingDecoder
+    >>> from recat_rl.nn.normalizer import ActionNormalizer
+    >>> dec = FlowMatchingDecoder.from_preset("small", action_dim=2, cond_dim=16)
+    >>> norm = ActionNormalizer.from_stats({"mean": torch.zeros(2), "std": torch.ones(2)})
+    >>> queue = ChunkedActionQueue(dec, norm, execute=4)
+    >>> td = TensorDict({("recat", "z"): torch.randn(3, 16), ("recat", "m"): torch.randn(3, 16),
+    ...                  "is_init": torch.ones(3, 1, dtype=torch.bool),
+    ...                  ("recat", "queue", "chunk"): torch.zeros(3, 16, 2),
+    ...                  ("recat", "queue", "position"): torch.zeros(3, dtype=torch.long)}, [3])
+    >>> out = queue(td)
+    >>> out["action"].shape, out["vla_action", "chunk"].shape, out["next", "recat", "queue", "position"]
+    (torch.Size([3, 2]), torch.Size([3, 16, 2]), tensor([1, 1, 1]))
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+
+from recat_rl import keys
+from recat_rl.nn.decoder import FlowMatchingDecoder
+from recat_rl.nn.normalizer import ActionNormalizer
+
+QUEUE_CHUNK = (*keys.QUEUE, "chunk")
+QUEUE_POSITION = (*keys.QUEUE, "position")
+REPLANNED = (*keys.QUEUE, "replanned")
+
+
+class ChunkedActionQueue(TensorDictModuleBase):
+    """Per-row action queues over a :class:`FlowMatchingDecoder`; see the module docstring.
+
+    Args:
+        decoder: the flow-matching decoder (``horizon`` = K).
+        normalizer: action statistics; actions leave un-normalized.
+        execute: k, the number of actions of each chunk executed before replanning (k <= K).
+        num_steps: N, Euler steps of the flow at sampling.
+        z_key / m_key: the decoder's conditioning (``m_key=None`` for a memoryless policy).
+    """
+
+    def __init__(
+        self,
+        decoder: FlowMatchingDecoder,
+        normalizer: ActionNormalizer,
+        *,
+        execute: int = 4,
+        num_steps: int = 4,
+        z_key=keys.Z,
+        m_key=keys.M,
+    ) -> None:
+        super().__init__()
+        if not 1 <= execute <= decoder.horizon:
+            raise ValueError(
+                f"execute: expected 1 <= k <= K={decoder.horizon} (the chunk length), got {execute}"
+            )
+        if num_steps < 1:
+            raise ValueError(f"num_steps: expected N >= 1 Euler steps, got {num_steps}")
+        if normalizer.action_dim != decoder.action_dim:
+            raise ValueError(
+                f"normalizer: statistics of dimension {normalizer.action_dim} do not match the "
+                f"decoder's action_dim={decoder.action_dim}"
+            )
+        self.decoder, self.normalizer = decoder, normalizer
+        self.execute, self.num_steps = execute, num_steps
+        self.z_key, self.m_key = z_key, m_key
+        self.generator = torch.Generator()
+        self.decoder_calls = 0  # number of decoder.sample calls (each on the rows that replan)
+        self.in_keys = [
+            z_key,
+            *([m_key] if m_key is not None else []),
+            keys.IS_INIT,
+            QUEUE_CHUNK,
+            QUEUE_POSITION,
+        ]
+        self.out_keys = [
+            keys.ACTION,
+            keys.ACTION_CHUNK,
+            REPLANNED,
+            ("next", *QUEUE_CHUNK),
+            ("next", *QUEUE_POSITION),
+        ]
+
+    def seed(self, seed: int) -> None:
+        """Seed the sampling noise: the same seed gives the same rollout."""
+        self.generator.manual_seed(seed)
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The queue state (``position = 0`` with ``is_init`` forces a first plan)."""
+        K, d = self.decoder.horizon, self.decoder.action_dim
+        return TensorDictPrimer(
+            {
+                QUEUE_CHUNK: Unbounded(shape=(K, d)),
+                QUEUE_POSITION: Unbounded(shape=(), dtype=torch.long),
+            },
+            expand_specs=True,
+        )
+
+    def _get(self, td: TensorDictBase, key, shape: tuple) -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"{key!r}: missing; add the policy's make_tensordict_primer() to the env"
+            )
+        if tuple(value.shape) != shape:
+            raise ValueError(f"{key!r}: expected shape {list(shape)}, got {list(value.shape)}")
+        return value
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = tensordict.reshape(-1)
+        n, K, d = td.shape[0], self.decoder.horizon, self.decoder.action_dim
+        if not self.normalizer.fitted:
+            raise ValueError(
+                "normalizer: action statistics missing at inference; fit the policy on a dataset "
+                "or load a checkpoint that carries them"
+            )
+        chunk = self._get(td, QUEUE_CHUNK, (n, K, d)).clone()
+        position = self._get(td, QUEUE_POSITION, (n,)).clone()
+        is_init = td.get(keys.IS_INIT).reshape(n)
+        replan = is_init | (position >= self.execute)
+        rows = replan.nonzero().squeeze(-1)
+        if rows.numel():
+            z = td.get(self.z_key)[rows]
+            m = td.get(self.m_key)[rows] if self.m_key is not None else None
+            g = self.generator if z.device.type == "cpu" else None
+            sampled = self.decoder.sample(z, m, num_steps=self.num_steps, generator=g)
+            chunk[rows] = self.normalizer.unnormalize(sampled).to(chunk.dtype)
+            position[rows] = 0
+            self.decoder_calls += 1
+        action = chunk[torch.arange(n), position]
+        out = {
+            keys.ACTION: action,
+            keys.ACTION_CHUNK: chunk,
+            REPLANNED: replan,
+            ("next", *QUEUE_CHUNK): chunk,
+            ("next", *QUEUE_POSITION): position + 1,
+        }
+        for key, value in out.items():
+            tensordict.set(key, value.reshape(tensordict.shape + value.shape[1:]))
+        return tensordict

@@ -1,0 +1,227 @@
+"""``ReCATPolicy``: observation encoder -> recurrent memory -> flow-matching decoder + action queue.
+
+A :class:`~tensordict.nn.TensorDictSequential` of four TensorDict modules (DESIGN.md, "Policy
+step semantics"):
+
+1. ``encoder`` (:class:`ObservationEncoder`): cameras, proprioception, instruction -> ``z_t``;
+2. ``memory`` (:class:`RecurrentMemory`): ``z_t`` and its state -> ``m_t`` (advances every step,
+   also while a chunk executes);
+3. ``queue`` (:class:`ChunkedActionQueue`): for the rows whose queue is empty (or that start an
+   episode) the ``decoder`` samples a K-step chunk with N Euler steps; every row emits one action.
+
+``memory=None`` builds the memoryless baseline (the decoder sees only ``z``).
+
+Training (:meth:`ReCATPolicy.loss`) takes ``[B, T]`` episode batches in TorchRL's recurrent
+mode: the encoder runs in parallel over time, the memory as one causal scan (``is_init`` resets
+inside rows), and the decoder's flow-matching loss is taken on the action chunks
+``a_t .. a_{t+K-1}`` starting at ``decoder_steps`` random steps per row (all steps if ``None``),
+with padding masks where a chunk runs past its episode's end (or past the row).
+
+Examples:
+    >>> import torch
+    >>> policy = ReCATPolicy.from_preset("small", action_dim=8, cameras=("side",), state_dim=9)
+    >>> policy.encoder is policy[0], policy.memory is policy[1], policy.decoder is policy[2].decoder
+    (True, True, True)
+    >>> total, trainable = policy.num_parameters()
+    >>> total == trainable
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import Compose, TensorDictPrimer
+from torchrl.modules import set_recurrent_mode
+
+from recat_rl import keys
+from recat_rl.modules.action_queue import ChunkedActionQueue
+from recat_rl.modules.encoder import ObservationEncoder
+from recat_rl.modules.memory import RecurrentMemory
+from recat_rl.nn.decoder import FlowMatchingDecoder
+from recat_rl.nn.normalizer import MODES, ActionNormalizer
+from recat_rl.ops._checks import segment_ids
+
+
+def chunk_targets(
+    actions: torch.Tensor, is_init: torch.Tensor, horizon: int, valid: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Action chunks ``A[b, t] = actions[b, t : t + K]`` and their padding masks.
+
+    ``actions [B, T, d]``, ``is_init [B, T]``: step ``t + j`` pads chunk ``t`` when it lies past
+    the row's end, in a later episode, or where ``valid`` is false.
+    Returns ``chunks [B, T, K, d]`` (zeros where padded) and ``pad [B, T, K]`` (True = padded).
+
+    Examples:
+        >>> a = torch.arange(5.).view(1, 5, 1)
+        >>> init = torch.tensor([[True, False, False, True, False]])
+        >>> chunks, pad = chunk_targets(a, init, horizon=3)
+        >>> chunks[0, 1, :, 0].tolist(), pad[0, 1].tolist()
+        ([1.0, 2.0, 0.0], [False, False, True])
+    """
+    B, T = actions.shape[:2]
+    seg = segment_ids(is_init, B, T, actions.device)
+    idx = torch.arange(T, device=actions.device).view(T, 1) + torch.arange(
+        horizon, device=actions.device
+    )
+    inside = idx < T  # [T, K]
+    idx = idx.clamp(max=T - 1)
+    same = seg[:, idx] == seg.unsqueeze(-1)  # [B, T, K]
+    pad = ~(inside & same)
+    if valid is not None:
+        pad |= ~valid[:, idx]
+    chunks = actions[:, idx].masked_fill(pad.unsqueeze(-1), 0.0)
+    return chunks, pad
+
+
+class ReCATPolicy(TensorDictSequential):
+    """Encoder, memory and chunked flow-matching decoder as one TorchRL policy."""
+
+    def __init__(
+        self,
+        encoder: ObservationEncoder,
+        memory: RecurrentMemory | None,
+        decoder: FlowMatchingDecoder,
+        normalizer: ActionNormalizer | None = None,
+        *,
+        execute: int = 4,
+        num_steps: int = 4,
+        decoder_steps: int | None = 16,
+    ) -> None:
+        normalizer = normalizer or ActionNormalizer(decoder.action_dim)
+        queue = ChunkedActionQueue(
+            decoder,
+            normalizer,
+            execute=execute,
+            num_steps=num_steps,
+            m_key=keys.M if memory is not None else None,
+        )
+        super().__init__(*[m for m in (encoder, memory, queue) if m is not None])
+        self.encoder, self.memory, self.queue = encoder, memory, queue
+        self.decoder_steps = decoder_steps
+
+    # -- parts -------------------------------------------------------------------------
+    @property
+    def decoder(self) -> FlowMatchingDecoder:
+        return self.queue.decoder
+
+    @property
+    def normalizer(self) -> ActionNormalizer:
+        return self.queue.normalizer
+
+    @classmethod
+    def from_preset(
+        cls,
+        name: str = "small",
+        *,
+        action_dim: int = 8,
+        cameras: Sequence[str] = ("side", "wrist"),
+        state_dim: int = 8,
+        memory: bool | Mapping = True,
+        encoder_options: Mapping | None = None,
+        decoder_options: Mapping | None = None,
+        **policy_options,
+    ) -> ReCATPolicy:
+        """The ``paper`` or ``small`` policy. ``memory``: ``True`` (the preset's memory),
+        ``False`` (memoryless baseline) or options for :meth:`RecurrentMemory.from_preset`."""
+        encoder = ObservationEncoder.from_preset(
+            name, cameras=cameras, state_dim=state_dim, **dict(encoder_options or {})
+        )
+        mem = None
+        if memory is not False:
+            mem = RecurrentMemory.from_preset(
+                name, **(dict(memory) if isinstance(memory, Mapping) else {})
+            )
+        width = encoder.config.width
+        decoder = FlowMatchingDecoder.from_preset(
+            name,
+            action_dim=action_dim,
+            cond_dim=width,
+            **({"conditioning": "none"} if mem is None else {}),
+            **dict(decoder_options or {}),
+        )
+        return cls(encoder, mem, decoder, **policy_options)
+
+    def num_parameters(self) -> tuple[int, int]:
+        """``(total, trainable)`` parameter counts."""
+        ps = list(self.parameters())
+        return sum(p.numel() for p in ps), sum(p.numel() for p in ps if p.requires_grad)
+
+    def summary(self) -> str:
+        """One line: parts, widths and parameter counts."""
+        total, trainable = self.num_parameters()
+        mem = "none" if self.memory is None else "+".join(self.memory.mixer.layers)
+        return (
+            f"ReCATPolicy(z={self.encoder.config.width}, memory={mem}, "
+            f"K={self.decoder.horizon}, k={self.queue.execute}, N={self.queue.num_steps}, "
+            f"conditioning={self.decoder.conditioning}): {total / 1e6:.2f}M params, "
+            f"{trainable / 1e6:.2f}M trainable"
+        )
+
+    def seed(self, seed: int) -> None:
+        """Seed the sampling noise of the decoder."""
+        self.queue.seed(seed)
+
+    def make_tensordict_primer(self) -> Compose:
+        """Primers of every stateful part (memory states and the action queue)."""
+        primers: list[TensorDictPrimer] = [self.queue.make_tensordict_primer()]
+        if self.memory is not None:
+            primers.insert(0, self.memory.make_tensordict_primer())
+        return Compose(*primers)
+
+    def set_normalization(self, stats: Mapping[str, torch.Tensor], mode: str | None = None) -> None:
+        """Load action statistics (``mean``/``std``, ``min``/``max`` or ``q01``/``q99``) into the
+        model; a dimension other than the policy's ``action_dim`` is an error."""
+        if mode is not None:
+            if mode not in MODES:
+                raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
+            self.normalizer.mode = mode
+        self.normalizer.set_stats(dict(stats))
+
+    # -- training ----------------------------------------------------------------------
+    def loss(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Flow-matching loss on a ``[B, T]`` batch of episodes (see the module docstring).
+
+        Needs the observation keys, ``"action" [B, T, d_a]`` and ``"is_init"``; an optional
+        ``("collector", "mask")`` / ``"mask"`` marks valid steps.
+        """
+        if batch.ndim != 2:
+            raise ValueError(
+                f"batch: expected a [B, T] tensordict of episodes, got shape {list(batch.shape)}"
+            )
+        B, T = batch.shape
+        actions = batch.get(keys.ACTION)
+        d = self.decoder.action_dim
+        if actions.shape != (B, T, d):
+            raise ValueError(
+                f"{keys.ACTION!r}: expected shape {[B, T, d]}, got {list(actions.shape)}"
+            )
+        is_init = batch.get(keys.IS_INIT).reshape(B, T)
+        valid = batch.get(("collector", "mask"), batch.get("mask", None))
+        td = batch.select(
+            *self.encoder.in_keys,
+            keys.IS_INIT,
+            *(self.memory.state_keys() if self.memory else []),
+            strict=False,
+        )
+        with set_recurrent_mode(True):
+            self.encoder(td)
+            if self.memory is not None:
+                self.memory(td)
+        chunks, pad = chunk_targets(actions, is_init, self.decoder.horizon, valid)
+        steps = torch.arange(T, device=actions.device).expand(B, T)
+        if self.decoder_steps is not None and self.decoder_steps < T:
+            scores = torch.rand(B, T, generator=generator, device="cpu").to(actions.device)
+            if valid is not None:
+                scores = scores.masked_fill(~valid.reshape(B, T), -1.0)
+            steps = scores.topk(self.decoder_steps, dim=1).indices
+        rows = torch.arange(B, device=actions.device).unsqueeze(-1)
+        z = td.get(keys.Z)[rows, steps].flatten(0, 1)
+        m = td.get(keys.M)[rows, steps].flatten(0, 1) if self.memory is not None else None
+        target = self.normalizer.normalize(chunks[rows, steps].flatten(0, 1))
+        return self.decoder.loss(
+            target, z, m, pad_mask=pad[rows, steps].flatten(0, 1), generator=generator
+        )
