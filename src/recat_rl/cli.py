@@ -16,14 +16,12 @@ import sys
 
 # name -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "rules": (
-        "recat_rl.nn.selfcheck:main",
-        "run every memory update rule: chunked-vs-step agreement and timing",
-    ),
-    "collect": (
-        "recat_rl.data.collect:main",
-        "record scripted-expert demonstrations of a PyBullet task",
-    ),
+    "collect": ("recat_rl.data.collect:main", "collect expert demonstrations of a task to disk"),
+    "train": ("recat_rl.training.cli:main", "train a policy by imitation of a dataset"),
+    "eval": ("recat_rl.evaluation.cli:main", "evaluate a checkpoint: success, stages, latency"),
+    "demo": ("recat_rl.demo:main", "collect, train ReCAT and a memoryless policy, compare"),
+    "bench": ("recat_rl.bench:main", "run a benchmark (demo, rules, or benchmarks/<name>.py)"),
+    "rules": ("recat_rl.nn.selfcheck:main", "check every memory update rule: chunked vs step"),
 }
 
 

@@ -1,0 +1,41 @@
+"""``recat-rl bench <name>``: run a benchmark.
+
+``demo`` (the end-to-end demo, see :mod:`recat_rl.demo`) and ``rules`` (the update-rule
+self-check) are built in; any other name runs ``benchmarks/<name>.py`` of a source checkout
+(for example ``recat-rl bench memory_rules --quick``), which writes
+``benchmarks/results/<name>.json``.
+"""
+
+from __future__ import annotations
+
+import runpy
+import sys
+from pathlib import Path
+
+BUILT_IN = {"demo": "recat_rl.demo:bench", "rules": "recat_rl.nn.selfcheck:main"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(argv or [])
+    if not argv or argv[0] in ("-h", "--help"):
+        found = sorted(p.stem for p in Path("benchmarks").glob("[!_]*.py"))
+        print(__doc__)
+        print("available:", ", ".join(sorted(BUILT_IN) + found))
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name in BUILT_IN:
+        import importlib
+
+        module, func = BUILT_IN[name].split(":")
+        return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    script = Path("benchmarks") / f"{name}.py"
+    if not script.exists():
+        known = sorted(BUILT_IN) + sorted(p.stem for p in Path("benchmarks").glob("[!_]*.py"))
+        print(
+            f"recat-rl bench: unknown benchmark {name!r}; expected one of {known}", file=sys.stderr
+        )
+        return 2
+    sys.argv = [str(script), *rest]
+    sys.path.insert(0, str(script.parent))
+    runpy.run_path(str(script), run_name="__main__")
+    return 0
