@@ -25,4 +25,4 @@ def test_memory_solves_cue_recall_and_mlp_cannot(cell, solved):
         assert result["greedy_return"] >= 0.9
     else:  # a memoryless policy cannot beat guessing (0.5) by more than sampling noise
         assert result["greedy_return"] <= 0.62
-    assert result["frames"] == 6400 and result["frames_per_s"] > 0
+    assert result["frames"] == 5120 and result["frames_per_s"] > 0  # 8 batches of 16 x 40

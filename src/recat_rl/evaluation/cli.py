@@ -37,6 +37,8 @@ class EvalConfig:
     """rollout videos per task"""
     image_size: int = 64
     """camera resolution of the envs (must match the policy's)"""
+    max_steps: int | None = None
+    """step limit per episode (default: the task's)"""
     ema: bool = True
     """use the EMA weights when the checkpoint has them"""
     name: str | None = None
@@ -56,6 +58,7 @@ def run(config: EvalConfig) -> dict:
         videos=config.videos,
         name=config.name,
         env_options={"image_size": config.image_size},
+        max_steps=config.max_steps,
     )
 
 

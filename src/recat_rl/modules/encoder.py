@@ -133,6 +133,19 @@ PRESETS: dict[str, EncoderConfig] = {
         text_heads=4,
         max_instruction_length=96,
     ),
+    # Test- and demo-sized: 32^2 images, 4x4 grid, width 64, 4 + 4 = 8 tokens per camera.
+    "tiny": EncoderConfig(
+        width=64,
+        image_size=32,
+        grid=4,
+        num_global=4,
+        window=2,
+        num_heads=2,
+        mixer_options={"mamba2": {"d_state": 16, "head_dim": 16}},
+        text_layers=1,
+        text_heads=2,
+        max_instruction_length=96,
+    ),
 }
 
 

@@ -8,7 +8,8 @@ Presets (:meth:`RecurrentMemory.from_preset`):
 
 * ``"paper"``: 6 blocks of width 768; blocks 1, 2, 3, 5, 6 use ``rule`` (Mamba-2,
   ``d_state=128``, no FFN), block 4 is causal attention with one FFN;
-* ``"small"``: the same structure at width 128 (``d_state=32``) for CPU runs.
+* ``"small"``: the same structure at width 128 (``d_state=32``) for CPU runs;
+* ``"tiny"``: width 64 (``d_state=16``) for tests and the CPU demo.
 
 Other rules than Mamba-2 are built at the parameter count of the Mamba-2 block they replace,
 the paper's protocol for comparing update rules.
@@ -53,6 +54,11 @@ PRESETS: dict[str, dict] = {
         d_model=128,
         mamba2=dict(d_state=32, head_dim=32),
         attention=dict(num_heads=4, max_context=1024),
+    ),
+    "tiny": dict(
+        d_model=64,
+        mamba2=dict(d_state=16, head_dim=16),
+        attention=dict(num_heads=2, max_context=1024),
     ),
 }
 ATTENTION_CACHE = ("k", "v", "length", "pos")

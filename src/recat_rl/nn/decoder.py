@@ -72,6 +72,8 @@ PRESETS: dict[str, dict] = {
     "paper": dict(horizon=16, d_model=768, cond_dim=768, num_blocks=4, num_heads=12),
     # same structure, CPU-sized (matches the small encoder / memory width 128)
     "small": dict(horizon=16, d_model=128, cond_dim=128, num_blocks=4, num_heads=4),
+    # tests and the CPU demo (matches the tiny encoder / memory width 64)
+    "tiny": dict(horizon=16, d_model=64, cond_dim=64, num_blocks=2, num_heads=2),
 }
 
 

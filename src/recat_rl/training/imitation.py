@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import NonTensorStack, TensorDict, TensorDictBase, pad_sequence
+from tensordict import NonTensorStack, TensorDictBase, pad_sequence
 
 from recat_rl import keys
 from recat_rl.data.dataset import EPISODE_KEY, dataset_stats
@@ -39,7 +39,7 @@ class PolicyConfig:
     """What builds a :class:`ReCATPolicy` (saved with every checkpoint)."""
 
     preset: str = "small"
-    """``small`` (CPU-sized) or ``paper``"""
+    """``tiny`` (tests, CPU demo), ``small`` (CPU-sized) or ``paper``"""
     memory: bool = True
     """with the recurrent memory (False: the memoryless baseline)"""
     memory_rule: str = "mamba2"
@@ -65,15 +65,23 @@ class PolicyConfig:
         mem = {"rule": self.memory_rule} if self.memory else False
         dec = {"conditioning": self.conditioning} if self.memory else {}
         policy = ReCATPolicy.from_preset(
-            self.preset, action_dim=self.action_dim, cameras=self.cameras,
-            state_dim=self.state_dim, memory=mem, encoder_options=enc, decoder_options=dec,
-            execute=self.execute, num_steps=self.num_steps, decoder_steps=self.decoder_steps,
+            self.preset,
+            action_dim=self.action_dim,
+            cameras=self.cameras,
+            state_dim=self.state_dim,
+            memory=mem,
+            encoder_options=enc,
+            decoder_options=dec,
+            execute=self.execute,
+            num_steps=self.num_steps,
+            decoder_steps=self.decoder_steps,
         )
         policy.normalizer.mode = self.normalization
         return policy
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """JSON-ready (tuples as lists), as saved in ``config.json``."""
+        return {**dataclasses.asdict(self), "cameras": list(self.cameras)}
 
     @classmethod
     def from_dict(cls, data: dict) -> PolicyConfig:
@@ -147,7 +155,9 @@ def train(config: ImitationConfig) -> dict:
     out = Path(config.train.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "run_config.json", _jsonable(dataclasses.asdict(config)))
-    trainer = Trainer(policy, policy.loss, batches, config.train, model_config=config.policy.to_dict())
+    trainer = Trainer(
+        policy, policy.loss, batches, config.train, model_config=config.policy.to_dict()
+    )
     return trainer.fit(resume=config.resume)
 
 
