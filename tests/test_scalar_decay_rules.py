@@ -98,9 +98,17 @@ def test_reset_equals_fresh_start(rule):
     reset = torch.zeros(B, T, dtype=torch.bool)
     reset[:, t0] = True
     if rule == "ssd":
-        d, s0, f = ssd_inputs(T, torch.float64), torch.randn(B, H, P, N, dtype=torch.float64), ssd_chunked
+        d, s0, f = (
+            ssd_inputs(T, torch.float64),
+            torch.randn(B, H, P, N, dtype=torch.float64),
+            ssd_chunked,
+        )
     else:
-        d, s0, f = mamba3_inputs(T, torch.float64), random_mamba3_state(torch.float64), mamba3_chunked
+        d, s0, f = (
+            mamba3_inputs(T, torch.float64),
+            random_mamba3_state(torch.float64),
+            mamba3_chunked,
+        )
     y, _ = f(**d, state=s0, reset=reset)
     tail = {k: (v if k in ("A", "D") else v[:, t0:]) for k, v in d.items()}
     y_fresh, _ = f(**tail)
@@ -158,7 +166,9 @@ def test_bad_input_names_the_argument():
     with pytest.raises(ValueError, match="log_a"):
         decay_scan_chunked(q, q, torch.randn(2, 5, H, P), torch.zeros(2, 5))
     with pytest.raises(ValueError, match="state"):
-        decay_scan_step(q[:, 0], q[:, 0], torch.randn(2, H, P), torch.zeros(2, H), torch.zeros(2, H, P))
+        decay_scan_step(
+            q[:, 0], q[:, 0], torch.randn(2, H, P), torch.zeros(2, H), torch.zeros(2, H, P)
+        )
     m = mamba3_inputs(5, torch.float32)
     with pytest.raises(ValueError, match="theta"):
         mamba3_chunked(**{**m, "theta": m["theta"][..., :1]})
