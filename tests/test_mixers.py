@@ -138,3 +138,13 @@ def test_state_accumulates_in_float32_for_low_precision_input():
     mixer = make("mamba2").to(torch.bfloat16)
     y, state = mixer(torch.randn(2, 10, D, dtype=torch.bfloat16))
     assert y.dtype == torch.bfloat16 and state["ssm"].dtype == torch.float32
+
+
+def test_selfcheck_runs_every_registered_rule(capsys):
+    """``recat-rl rules`` (and benchmarks/memory_rules.py) cover every rule in MIXERS."""
+    from recat_rl.nn.selfcheck import DEFAULT_OPTIONS, main
+
+    assert set(DEFAULT_OPTIONS) == set(MIXERS)
+    assert main(["--d-model", "64", "--T", "20", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    assert all(rule in out for rule in MIXERS) and "all rules agree" in out

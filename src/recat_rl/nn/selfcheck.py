@@ -29,6 +29,8 @@ DEFAULT_OPTIONS: dict[str, dict] = {
     "gated_deltanet": dict(),
     "gated_deltanet2": dict(),
     "attention": dict(max_context=4096),
+    "lstm": dict(),
+    "gru": dict(),
 }
 
 
