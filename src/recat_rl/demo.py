@@ -44,6 +44,8 @@ class DemoConfig:
     """task (count, timer, recall, pick_place)"""
     demos: int = 50
     """expert demonstrations"""
+    preset: str = "tiny"
+    """policy size: tiny (CPU demo), small or paper"""
     image_size: int = 64
     """camera resolution"""
     steps: int = 300
@@ -55,6 +57,8 @@ class DemoConfig:
     """evaluation rollouts per policy"""
     num_envs: int = 4
     """parallel evaluation envs"""
+    max_steps: int | None = None
+    """step limit of evaluation episodes (default: the task's)"""
     videos: int = 1
     seed: int = 0
 
@@ -67,7 +71,7 @@ def _train(cfg: DemoConfig, name: str, memory: bool) -> Path:
     train(
         ImitationConfig(
             data=str(Path(cfg.out) / "demos"),
-            policy=PolicyConfig(memory=memory, image_size=cfg.image_size),
+            policy=PolicyConfig(preset=cfg.preset, memory=memory, image_size=cfg.image_size),
             train=TrainConfig(
                 steps=cfg.steps,
                 batch_size=cfg.batch_size,
@@ -114,6 +118,7 @@ def run_demo(cfg: DemoConfig) -> dict:
             videos=cfg.videos,
             name=name,
             env_options={"image_size": cfg.image_size},
+            max_steps=cfg.max_steps,
         )
         times[f"eval_{name}_s"] = time.perf_counter() - t0
     times["total_s"] = sum(times.values())

@@ -121,6 +121,7 @@ PRESETS: dict[str, EncoderConfig] = {
     # 2 x 224^2 cameras, 16x16 grid, width 768, 64 global + 16 local = 80 tokens per camera.
     "paper": EncoderConfig(),
     # Same structure, CPU-sized: 64^2 images, 8x8 grid, width 128, 12 + 4 = 16 tokens per camera.
+    # Within-frame sequences are short: SSD chunks of 16 halve the CPU time of chunks of 64.
     "small": EncoderConfig(
         width=128,
         image_size=64,
@@ -128,7 +129,7 @@ PRESETS: dict[str, EncoderConfig] = {
         num_global=12,
         window=4,
         num_heads=4,
-        mixer_options={"mamba2": {"d_state": 16, "head_dim": 32}},
+        mixer_options={"mamba2": {"d_state": 16, "head_dim": 32, "chunk_size": 16}},
         text_layers=2,
         text_heads=4,
         max_instruction_length=96,
@@ -141,7 +142,7 @@ PRESETS: dict[str, EncoderConfig] = {
         num_global=4,
         window=2,
         num_heads=2,
-        mixer_options={"mamba2": {"d_state": 16, "head_dim": 16}},
+        mixer_options={"mamba2": {"d_state": 16, "head_dim": 16, "chunk_size": 16}},
         text_layers=1,
         text_heads=2,
         max_instruction_length=96,
