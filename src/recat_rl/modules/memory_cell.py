@@ -46,7 +46,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
@@ -136,34 +136,34 @@ class MemoryCell(TensorDictModuleBase):
             )
         return is_init.bool()
 
-    def _read_state(self, td: TensorDictBase, starts_episode: torch.Tensor) -> dict:
-        """The state at the rows of ``td`` (``[N]``), zeros for absent keys at episode starts."""
+    def _read_state(self, td: TensorDictBase, starts_episode: torch.Tensor) -> TensorDict:
+        """The state at the rows of ``td`` (``[N]``), zeros for absent keys at episode starts.
+
+        Present entries are used as they are (no copy): the per-step path allocates nothing here.
+        """
         n = td.shape[0]
-        zeros = self.mixer.init_state(n, device=td.device)
-        state = {}
+        values, missing = {}, []
         for key, (shape, _) in self._state_specs.items():
             value = td.get(key, None)
             if value is None:
-                if not bool(starts_episode.all()):
-                    raise KeyError(
-                        f"{key!r}: recurrent state missing from the tensordict and not every row "
-                        "starts an episode; add this module's make_tensordict_primer() to the "
-                        "env, or keep the key in storage"
-                    )
-                value = zeros[self._mixer_keys[key]]
+                missing.append(key)
             elif tuple(value.shape) != (n, *shape):
                 raise ValueError(
                     f"{key!r}: expected state shape {[n, *shape]}, got {list(value.shape)} "
                     "(is the env's primer from another module?)"
                 )
-            state[self._mixer_keys[key]] = value
-        return state
-
-    def _to_state(self, values: dict, n: int):
-        zeros = self.mixer.init_state(n)
-        for k, v in values.items():
-            zeros[k] = v.to(zeros[k].dtype)
-        return zeros
+            else:
+                values[self._mixer_keys[key]] = value
+        if missing:
+            if not bool(starts_episode.all()):
+                raise KeyError(
+                    f"{missing[0]!r}: recurrent state missing from the tensordict and not every "
+                    "row starts an episode; add this module's make_tensordict_primer() to the "
+                    "env, or keep the key in storage"
+                )
+            zeros = self.mixer.init_state(n, device=td.device)
+            values.update({self._mixer_keys[k]: zeros[self._mixer_keys[k]] for k in missing})
+        return TensorDict(values, batch_size=[n], device=td.device)
 
     # -- forward -------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -188,8 +188,9 @@ class MemoryCell(TensorDictModuleBase):
                 f"{self.in_key!r}: expected shape {[*td.shape, self.d_model]}, got {list(td.get(self.in_key).shape)}"
             )
         is_init = self._is_init(flat)
-        state = self._to_state(self._read_state(flat, is_init), flat.shape[0])
-        state = state.apply(lambda s: torch.where(is_init.view(-1, *[1] * (s.dim() - 1)), 0, s))
+        state = self._read_state(flat, is_init)
+        if bool(is_init.any()):
+            state = state.apply(lambda s: torch.where(is_init.view(-1, *[1] * (s.dim() - 1)), 0, s))
         y, new = self.mixer.step(x, state)
         out = {self.out_key: y}
         for key, mkey in self._mixer_keys.items():
@@ -210,7 +211,7 @@ class MemoryCell(TensorDictModuleBase):
             )
         is_init = self._is_init(shaped)
         first = shaped[:, 0]
-        state0 = self._to_state(self._read_state(first, is_init[:, 0]), N)
+        state0 = self._read_state(first, is_init[:, 0])
         reset = is_init.clone()
         reset[:, 0] = False  # the first step starts from its stored state (zero at true starts)
         y, final = self.mixer(x, state0, reset)
