@@ -351,3 +351,27 @@ def test_frame_encoder_rejects_padding_that_is_not_a_prefix():
     pad = torch.tensor([[False, True, False]])
     with pytest.raises(ValueError, match="left padding"):
         enc(torch.randn(1, 3, 16), pad)
+
+
+def test_text_stride_pools_instruction_tokens():
+    """Pooling bytes shortens the frame-encoder sequence; the instruction still changes z."""
+    enc1 = ObservationEncoder.from_preset("tiny", cameras=("side",), state_dim=4, text_stride=1)
+    enc4 = ObservationEncoder.from_preset("tiny", cameras=("side",), state_dim=4)
+    assert enc4.config.text_stride == 4
+    t1, _ = enc1._instruction_tokens(["pick up the red cube"])  # 20 bytes
+    t4, _ = enc4._instruction_tokens(["pick up the red cube"])
+    assert t1.shape[1] == 20 and t4.shape[1] == 5
+    td = TensorDict(
+        {
+            ("observation", "image", "side"): torch.randint(
+                0, 256, (2, 3, 32, 32), dtype=torch.uint8
+            ),
+            ("observation", "state"): torch.randn(2, 4),
+        },
+        [2],
+    )
+    a = enc4(td.clone().set("language_instruction", "pick up the red cube"))["recat", "z"]
+    b = enc4(td.clone().set("language_instruction", "pick up the blue cube"))["recat", "z"]
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="text_stride"):
+        ObservationEncoder.from_preset("tiny", text_stride=0)

@@ -109,6 +109,9 @@ class EncoderConfig:
     text_layers: int = 2
     text_heads: int = 12
     max_instruction_length: int = 128
+    text_stride: int = 1
+    """instruction features averaged into one frame-encoder token (1: one token per text token;
+    byte-level text gives ~4x more tokens than subwords, so the CPU presets pool 4 bytes)"""
     truncate_instruction: bool = False
     freeze_vision: bool | None = None
     freeze_text: bool | None = None
@@ -133,6 +136,7 @@ PRESETS: dict[str, EncoderConfig] = {
         text_layers=2,
         text_heads=4,
         max_instruction_length=96,
+        text_stride=4,
     ),
     # Test- and demo-sized: 32^2 images, 4x4 grid, width 64, 4 + 4 = 8 tokens per camera.
     "tiny": EncoderConfig(
@@ -146,8 +150,27 @@ PRESETS: dict[str, EncoderConfig] = {
         text_layers=1,
         text_heads=2,
         max_instruction_length=96,
+        text_stride=4,
     ),
 }
+
+
+def pool_tokens(features: torch.Tensor, stride: int) -> torch.Tensor:
+    """Average ``[L, C]`` features over windows of ``stride`` steps -> ``[ceil(L / stride), C]``
+    (the last window averages the steps it has).
+
+    Examples:
+        >>> pool_tokens(torch.arange(5.).view(5, 1), 2).flatten().tolist()
+        [0.5, 2.5, 4.0]
+    """
+    if stride == 1:
+        return features
+    L = features.shape[0]
+    n = -(-L // stride)
+    padded = nn.functional.pad(features, (0, 0, 0, n * stride - L))
+    counts = torch.full((n, 1), float(stride), dtype=features.dtype, device=features.device)
+    counts[-1] = L - (n - 1) * stride
+    return padded.view(n, stride, -1).sum(1) / counts
 
 
 def _adapt(backbone: nn.Module, frozen: bool, rank: int) -> nn.Module:
@@ -195,6 +218,8 @@ class ObservationEncoder(TensorDictModuleBase):
             raise ValueError(f"cameras: expected distinct camera names, got {cams!r}")
         if config.state_dim < 1:
             raise ValueError(f"state_dim: expected a positive int, got {config.state_dim}")
+        if config.text_stride < 1:
+            raise ValueError(f"text_stride: expected a positive int, got {config.text_stride}")
         self.config, self.cameras, self.out_dim = config, cams, config.width
         D = config.width
         if vision is None:
@@ -416,7 +441,10 @@ class ObservationEncoder(TensorDictModuleBase):
 
     def _instruction_tokens(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Projected tokens, left-padded ``[U, L, D]``, and padding ``[U, L]`` (``None``: none)."""
-        feats = [f.to(self.text_type.dtype) for f in self._backbone_text(texts)]
+        stride = self.config.text_stride
+        feats = [
+            pool_tokens(f.to(self.text_type.dtype), stride) for f in self._backbone_text(texts)
+        ]
         tokens = pad_sequence(feats, batch_first=True, padding_side="left")
         tokens = self.text_proj(tokens) + self.text_type
         lengths = [f.shape[0] for f in feats]
