@@ -46,14 +46,14 @@ class DemoConfig:
     """expert demonstrations"""
     preset: str = "tiny"
     """policy size: tiny (CPU demo), small or paper"""
-    image_size: int = 64
+    image_size: int = 32
     """camera resolution"""
     steps: int = 300
     """training steps per policy"""
-    batch_size: int = 4
+    batch_size: int = 2
     """episodes per training batch"""
     lr: float = 1e-3
-    episodes: int = 20
+    episodes: int = 10
     """evaluation rollouts per policy"""
     num_envs: int = 4
     """parallel evaluation envs"""
