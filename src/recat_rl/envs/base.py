@@ -34,6 +34,7 @@ Examples:
 
 from __future__ import annotations
 
+import abc
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -47,7 +48,7 @@ from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW, HOME, MAX_WIDTH, Panda
 SIM_HZ = 240
 
 
-class PandaTaskEnv(gym.Env):
+class PandaTaskEnv(gym.Env, abc.ABC):
     """Base class of the Panda tasks; see the module docstring for the contract."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 15}
@@ -100,33 +101,33 @@ class PandaTaskEnv(gym.Env):
         self.t = 0
 
     # -- task hooks ----------------------------------------------------------------------------
+    @abc.abstractmethod
     def make_instruction(self) -> str:
         """The default instruction of the task."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def parse_instruction(self, instruction: str) -> None:
         """Read the task parameters from ``instruction``; raise ``ValueError`` if unsupported."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def step_limit(self) -> int:
         """The default episode length (steps) for the parsed instruction."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def build_scene(self, options: dict[str, Any]) -> None:
         """Create the task objects at (random or given) positions."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def update_stage(self) -> bool:
         """Update the stage fields after a control step; return ``True`` when terminal."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def stage(self) -> dict[str, Any]:
         """The current stage fields (keys of :attr:`stage_fields`)."""
-        raise NotImplementedError
 
     @property
-    def success(self) -> bool:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def success(self) -> bool: ...
 
     # -- helpers for the tasks ------------------------------------------------------------------
     @property

@@ -35,6 +35,7 @@ Examples:
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Callable
 
@@ -118,12 +119,12 @@ class DeltaMixerBase(Mixer):
         self.o_proj = nn.Linear(self.value_dim, d_model, bias=False)
         self.build_gates()
 
-    def build_gates(self) -> None:
-        raise NotImplementedError(f"{type(self).__name__} must define build_gates()")
+    @abc.abstractmethod
+    def build_gates(self) -> None: ...
 
+    @abc.abstractmethod
     def gates(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The kernel's gate arguments for ``x [..., D]`` (in the kernel's compute dtype)."""
-        raise NotImplementedError(f"{type(self).__name__} must define gates()")
 
     def state_shapes(self) -> StateShapes:
         return {

@@ -15,6 +15,8 @@ bad input fails the same way for every rule.
 
 from __future__ import annotations
 
+import abc
+
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -29,7 +31,7 @@ def _as_tuple(key: StateKey) -> tuple[str, ...]:
     return key if isinstance(key, tuple) else (key,)
 
 
-class Mixer(nn.Module):
+class Mixer(nn.Module, abc.ABC):
     """Base class of the memory mixers; see the module docstring for the contract."""
 
     rule: str = "abstract"
@@ -48,17 +50,17 @@ class Mixer(nn.Module):
         self.d_model = d_model
 
     # -- to implement -------------------------------------------------------------------
+    @abc.abstractmethod
     def state_shapes(self) -> StateShapes:
         """Per-row shape of every state entry, and its dtype (``None``: the float state dtype)."""
-        raise NotImplementedError(f"{type(self).__name__} must define state_shapes()")
 
+    @abc.abstractmethod
     def _forward(
         self, x: torch.Tensor, state: TensorDict, reset: torch.Tensor | None
-    ) -> tuple[torch.Tensor, TensorDict]:
-        raise NotImplementedError(f"{type(self).__name__} must define _forward()")
+    ) -> tuple[torch.Tensor, TensorDict]: ...
 
-    def _step(self, x: torch.Tensor, state: TensorDict) -> tuple[torch.Tensor, TensorDict]:
-        raise NotImplementedError(f"{type(self).__name__} must define _step()")
+    @abc.abstractmethod
+    def _step(self, x: torch.Tensor, state: TensorDict) -> tuple[torch.Tensor, TensorDict]: ...
 
     # -- public contract ----------------------------------------------------------------
     def init_state(
