@@ -21,7 +21,7 @@ def config(out, episodes, **kw):
 
 
 class StopCollectionError(Exception):
-    pass
+    """Raised by the test hook to interrupt a collection."""
 
 
 def stop_after(n):

@@ -8,8 +8,9 @@ import sys
 import pytest
 import torch
 
-pytest.importorskip("datasets")
-pytest.importorskip("huggingface_hub")
+# the optional `lerobot` extra (pip install -e ".[lerobot]"), installed by the README and CI
+pytest.importorskip("datasets", reason="needs the lerobot extra: datasets")
+pytest.importorskip("huggingface_hub", reason="needs the lerobot extra: huggingface_hub")
 
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.data.episodes import merged_storage

@@ -176,8 +176,7 @@ def test_trainable_builtin_backbones_get_gradients():
 # -- pretrained backbones from disk ----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def pretrained_dirs(tmp_path_factory):
-    transformers = pytest.importorskip("transformers")
-    pytest.importorskip("peft")
+    import transformers  # a core dependency (with peft): this path must run, never skip
     from tokenizers import Tokenizer, models, pre_tokenizers, processors
 
     root = tmp_path_factory.mktemp("pretrained")
