@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from conftest import step_loop, zero_rows
 from recat_rl.nn.attention import BidirectionalAttention, CausalAttention
 from recat_rl.ops.causal_attention import (
     KVCache,
@@ -35,14 +36,6 @@ def rel_rms(a: torch.Tensor, b: torch.Tensor) -> float:
     return ((a - b).pow(2).mean().sqrt() / b.pow(2).mean().sqrt().clamp_min(1e-30)).item()
 
 
-def zero_rows(state: TensorDict, rows: torch.Tensor) -> TensorDict:
-    """The state with the rows where ``rows`` is True reset to the fresh (zero) state."""
-    return TensorDict(
-        {k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), 0, v) for k, v in state.items()},
-        batch_size=state.batch_size,
-    )
-
-
 def warm_state(mixer: CausalAttention, B: int, dtype: torch.dtype, steps: int = 6) -> TensorDict:
     """A non-empty state built by stepping random inputs; row b restarts at step b, so the rows
     hold different numbers of entries."""
@@ -51,16 +44,6 @@ def warm_state(mixer: CausalAttention, B: int, dtype: torch.dtype, steps: int = 
         state = zero_rows(state, torch.arange(B) == t)
         _, state = mixer.step(torch.randn(B, mixer.d_model, dtype=dtype), state)
     return state
-
-
-def step_loop(mixer, x, state, reset):
-    ys = []
-    for t in range(x.shape[1]):
-        if reset is not None:
-            state = zero_rows(state, reset[:, t])
-        y, state = mixer.step(x[:, t], state)
-        ys.append(y)
-    return torch.stack(ys, 1), state
 
 
 def random_reset(B: int, T: int, gen: torch.Generator) -> torch.Tensor:
@@ -93,7 +76,7 @@ def test_forward_equals_step_loop(T, B, with_reset, context, dtype):
     reset = random_reset(B, T, torch.Generator().manual_seed(T)) if with_reset else None
     with torch.no_grad():
         y, s = mixer(x, state, reset)
-        y_loop, s_loop = step_loop(mixer, x, state, reset)
+        y_loop, s_loop = step_loop(mixer.step, x, state, reset)
     assert rel_rms(y, y_loop) <= TOL[dtype]
     assert_same_state(s, s_loop, TOL[dtype])
 
@@ -205,7 +188,9 @@ def test_reset_equals_fresh_state(L):
     with torch.no_grad():
         y, s = mixer(x, state, reset)
         y_fresh, s_fresh = mixer(x[:, t0:])
-        y_steps, _ = step_loop(mixer, x[:, t0:], mixer.init_state(B, dtype=torch.float64), None)
+        y_steps, _ = step_loop(
+            mixer.step, x[:, t0:], mixer.init_state(B, dtype=torch.float64), None
+        )
     assert rel_rms(y[:, t0:], y_fresh) <= 1e-12
     assert rel_rms(y_steps, y_fresh) <= 1e-12
     assert_same_state(s, s_fresh, 1e-12)

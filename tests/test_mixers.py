@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import TensorDict
 
-from conftest import rel_rms
+from conftest import rel_rms, step_loop
 from recat_rl.nn import MIXERS, build_mixer, count_parameters
 
 D = 32
@@ -24,20 +23,6 @@ RULES = sorted(MIXERS)
 
 def make(rule, dtype=torch.float32):
     return build_mixer(rule, D, **SMALL[rule]).to(dtype)
-
-
-def zero_rows(state: TensorDict, rows: torch.Tensor) -> TensorDict:
-    return state.apply(lambda s: torch.where(rows.view(-1, *[1] * (s.dim() - 1)), 0, s))
-
-
-def step_loop(mixer, x, state, reset):
-    ys = []
-    for t in range(x.shape[1]):
-        if reset is not None:
-            state = zero_rows(state, reset[:, t])
-        y, state = mixer.step(x[:, t], state)
-        ys.append(y)
-    return torch.stack(ys, 1), state
 
 
 def test_every_rule_is_registered_and_builds():
@@ -58,7 +43,7 @@ def test_forward_equals_step_loop(rule, dtype, tol, batch, with_reset):
             x = torch.randn(batch, T, D, dtype=dtype)
             reset = (torch.rand(batch, T) < 0.05) if with_reset else None
             y, s = mixer(x, s0, reset)
-            y_loop, s_loop = step_loop(mixer, x, s0, reset)
+            y_loop, s_loop = step_loop(mixer.step, x, s0, reset)
             assert rel_rms(y, y_loop) <= tol, (rule, T)
             for key in s_loop.keys(include_nested=True, leaves_only=True):
                 assert rel_rms(s[key].double(), s_loop[key].double()) <= tol, (rule, T, key)

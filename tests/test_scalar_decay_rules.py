@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import rel_rms
+from conftest import rel_rms, step_loop
 from recat_rl.ops.decay_scan import decay_scan_chunked, decay_scan_step
 from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
 from recat_rl.ops.ssd import ssd_chunked, ssd_step
@@ -31,39 +31,14 @@ def mamba3_inputs(T, dtype, batch=B):
     return d
 
 
-def at(d, t):
-    """Slice the time axis of the per-step inputs (``A`` and ``D`` have none)."""
-    return {k: (v if k in ("A", "D") else v[:, t]) for k, v in d.items()}
+def kernel_loop(step_kernel, d, state, reset):
+    """Loop ``step_kernel`` over time; ``A`` and ``D`` have no time axis."""
+    timed = {k: v for k, v in d.items() if k not in ("A", "D")}
 
+    def step(x_t, s):
+        return step_kernel(**x_t, A=d["A"], D=d["D"], state=s)
 
-def zero_rows(state, rows):
-    if isinstance(state, torch.Tensor):
-        return torch.where(rows.view(-1, *[1] * (state.dim() - 1)), 0.0, state)
-    return type(state)(*(zero_rows(s, rows) for s in state))
-
-
-def run_ssd_loop(d, state, reset):
-    ys = []
-    for t in range(d["x"].shape[1]):
-        if reset is not None:
-            state = zero_rows(state, reset[:, t])
-        kw = at(d, t)
-        D = kw.pop("D")
-        y, state = ssd_step(**kw, state=state, D=D)
-        ys.append(y)
-    return torch.stack(ys, 1), state
-
-
-def run_mamba3_loop(d, state, reset):
-    ys = []
-    for t in range(d["x"].shape[1]):
-        if reset is not None:
-            state = zero_rows(state, reset[:, t])
-        kw = at(d, t)
-        D = kw.pop("D")
-        y, state = mamba3_step(**kw, state=state, D=D)
-        ys.append(y)
-    return torch.stack(ys, 1), state
+    return step_loop(step, timed, state, reset)
 
 
 def random_mamba3_state(dtype, batch=B):
@@ -80,13 +55,13 @@ def test_chunked_equals_step_loop(dtype, tol, T, batch, with_reset):
     d = ssd_inputs(T, dtype, batch)
     s0 = torch.randn(batch, H, P, N, dtype=dtype)
     y, h = ssd_chunked(**d, state=s0, reset=reset)
-    y_loop, h_loop = run_ssd_loop(d, s0, reset)
+    y_loop, h_loop = kernel_loop(ssd_step, d, s0, reset)
     assert rel_rms(y, y_loop) <= tol and rel_rms(h, h_loop) <= tol
 
     d = mamba3_inputs(T, dtype, batch)
     s0 = random_mamba3_state(dtype, batch)
     y, s = mamba3_chunked(**d, state=s0, reset=reset)
-    y_loop, s_loop = run_mamba3_loop(d, s0, reset)
+    y_loop, s_loop = kernel_loop(mamba3_step, d, s0, reset)
     assert rel_rms(y, y_loop) <= tol
     for a, b in zip(s, s_loop, strict=True):
         assert rel_rms(torch.cos(a), torch.cos(b)) <= tol  # angles agree modulo 2 pi
