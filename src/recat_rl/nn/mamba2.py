@@ -36,6 +36,14 @@ def init_dt_bias(heads: int, dt_min: float = 1e-3, dt_max: float = 0.1) -> torch
     return dt + torch.log(-torch.expm1(-dt))  # inverse softplus
 
 
+def inner_width(d_model: int, d_inner: int | None, expand: int, head_dim: int) -> int:
+    """The inner width ``d_inner`` (default ``expand * d_model``), a multiple of ``head_dim``."""
+    d_inner = expand * d_model if d_inner is None else d_inner
+    if d_inner % head_dim:
+        raise ValueError(f"d_inner: expected a multiple of head_dim={head_dim}, got {d_inner}")
+    return d_inner
+
+
 def head_multiples(d_model: int, head_dim: int) -> list[int]:
     """Inner widths ``head_dim * i`` up to ``8 * d_model``: the widths a head layout allows."""
     return [head_dim * i for i in range(1, 8 * d_model // head_dim + 1)]
@@ -61,9 +69,7 @@ class Mamba2(Mixer):
         bias: bool = False,
     ) -> None:
         super().__init__(d_model)
-        d_inner = expand * d_model if d_inner is None else d_inner
-        if d_inner % head_dim:
-            raise ValueError(f"d_inner: expected a multiple of head_dim={head_dim}, got {d_inner}")
+        d_inner = inner_width(d_model, d_inner, expand, head_dim)
         self.d_state, self.head_dim, self.d_inner = d_state, head_dim, d_inner
         self.n_heads, self.n_groups, self.chunk_size = d_inner // head_dim, n_groups, chunk_size
         if self.n_heads % n_groups:

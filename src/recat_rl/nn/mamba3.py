@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from recat_rl.nn.mamba2 import head_multiples, init_dt_bias
+from recat_rl.nn.mamba2 import head_multiples, init_dt_bias, inner_width
 from recat_rl.nn.mixer import Mixer, StateShapes
 from recat_rl.nn.norm import GatedRMSNorm
 from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
@@ -48,9 +48,7 @@ class Mamba3(Mixer):
         bias: bool = False,
     ) -> None:
         super().__init__(d_model)
-        d_inner = expand * d_model if d_inner is None else d_inner
-        if d_inner % head_dim:
-            raise ValueError(f"d_inner: expected a multiple of head_dim={head_dim}, got {d_inner}")
+        d_inner = inner_width(d_model, d_inner, expand, head_dim)
         if d_state % 2:
             raise ValueError(f"d_state: expected an even number (rotation pairs), got {d_state}")
         self.d_state, self.head_dim, self.d_inner = d_state, head_dim, d_inner
