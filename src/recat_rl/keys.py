@@ -25,6 +25,15 @@ Z = ("recat", "z")  # frame feature
 M = ("recat", "m")  # memory readout
 MEMORY = ("recat", "memory")  # + (<layer>, <state>)
 QUEUE = ("recat", "queue")  # + (<field>,)
+HISTORY = ("recat", "history")  # short-history window (modules/history.py)
+HISTORY_FEATURES = (*HISTORY, "features")  # [*B, W, D] the window, oldest first
+HISTORY_VALID = (*HISTORY, "valid")  # [*B, W] bool, False before the episode start
+HISTORY_BUFFER = (*HISTORY, "buffer")  # state: ring buffer of past features [*B, L, D]
+HISTORY_COUNT = (*HISTORY, "count")  # state: steps since the episode start [*B] long
+RETRIEVAL = ("recat", "retrieval")  # gated retrieval memory (modules/retrieval.py)
+RETRIEVAL_GATE = (*RETRIEVAL, "gate")  # [*B, 1] the gate g_t in {0, 1}
+RETRIEVAL_STORE = (*RETRIEVAL, "store")  # state: FIFO of written features [*B, C, D]
+RETRIEVAL_COUNT = (*RETRIEVAL, "count")  # state: steps since the episode start [*B] long
 
 
 def image(camera: str) -> tuple[str, str, str]:

@@ -2,6 +2,7 @@
 
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.encoder import EncoderConfig, ObservationEncoder
+from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.memory import RecurrentMemory
 from recat_rl.modules.memory_cell import MemoryCell, make_memory_cell
 from recat_rl.modules.policy import ReCATPolicy
@@ -15,5 +16,6 @@ __all__ = [
     "ObservationEncoder",
     "ReCATPolicy",
     "RecurrentMemory",
+    "ShortHistory",
     "make_memory_cell",
 ]
