@@ -14,6 +14,11 @@ conditioned Action Generation" (flow convention in :mod:`recat_rl.nn.flow_matchi
   final modulation;
 - ``z [B, cond_dim]`` or ``[B, n_z, cond_dim]`` and ``m [B, memory_dim]`` or
   ``[B, n_m, memory_dim]`` are one token or several; each is layer-normed once before use.
+  ``m_pad [B, n_m]`` (bool, True = padding; optional, keyword of :meth:`velocity`,
+  :meth:`loss` and :meth:`sample`) is a key padding mask over the ``m`` tokens (e.g. the slots
+  of a short-history window before the episode start): padded tokens get no attention weight and
+  are left out of ``mean(m)``; every row needs one real token. Without it every token counts,
+  exactly as before.
 
 How ``m`` enters (``conditioning``, the paper's memory-to-action ablation):
 
@@ -87,12 +92,15 @@ class Attention(nn.Module):
         self.kv = nn.Linear(kv_dim, 2 * d_model)
         self.out = nn.Linear(d_model, d_model)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor, pad: torch.Tensor | None = None
+    ) -> torch.Tensor:
         B, K, D = x.shape
         H = self.num_heads
         q = self.q(x).view(B, K, H, D // H).transpose(1, 2)
         k, v = self.kv(context).view(B, context.shape[1], 2, H, D // H).unbind(2)
-        y = F.scaled_dot_product_attention(q, k.transpose(1, 2), v.transpose(1, 2))
+        mask = None if pad is None else ~pad[:, None, None, :]  # True = attend
+        y = F.scaled_dot_product_attention(q, k.transpose(1, 2), v.transpose(1, 2), mask)
         return self.out(y.transpose(1, 2).reshape(B, K, D))
 
 
@@ -146,6 +154,7 @@ class DecoderBlock(nn.Module):
         z: torch.Tensor,
         m: torch.Tensor | None,
         m_pooled: torch.Tensor | None,
+        m_pad: torch.Tensor | None = None,
     ) -> torch.Tensor:
         mods = self.modulation(c).unsqueeze(1).chunk(3 * self.num_sublayers, dim=-1)
         mods = iter(zip(mods[0::3], mods[1::3], mods[2::3], strict=True))
@@ -167,7 +176,7 @@ class DecoderBlock(nn.Module):
 
         if self.m_attn is not None:
             shift, scale, gate = next(mods)
-            x = x + gate * self.m_attn(pre(x, shift, scale), m)
+            x = x + gate * self.m_attn(pre(x, shift, scale), m, m_pad)
 
         shift, scale, gate = next(mods)
         return x + gate * self.ffn(pre(x, shift, scale))
@@ -328,6 +337,18 @@ class FlowMatchingDecoder(nn.Module):
             raise ValueError(f"{name}: expected at least one token, got shape {tuple(t.shape)}")
         return t
 
+    def _check_pad(self, m_pad: torch.Tensor | None, m: torch.Tensor | None) -> None:
+        """``m_pad`` must be a bool ``[B, n_m]`` mask with one real token per row."""
+        if m_pad is None:
+            return
+        if m is None:
+            raise ValueError("m_pad: given without m")
+        check_shape("m_pad", m_pad, m.shape[:2], ("B", "n_m"))
+        if m_pad.dtype != torch.bool:
+            raise ValueError(f"m_pad: expected dtype torch.bool, got {m_pad.dtype}")
+        if bool(m_pad.all(dim=1).any()):
+            raise ValueError("m_pad: every row needs at least one real (unpadded) m token")
+
     def _context(
         self, z: torch.Tensor, m: torch.Tensor | None, batch: int
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -348,15 +369,25 @@ class FlowMatchingDecoder(nn.Module):
 
     # ----------------------------------------------------------------------------- model
     def _velocity(
-        self, x_tau: torch.Tensor, tau: torch.Tensor, z: torch.Tensor, m: torch.Tensor | None
+        self,
+        x_tau: torch.Tensor,
+        tau: torch.Tensor,
+        z: torch.Tensor,
+        m: torch.Tensor | None,
+        m_pad: torch.Tensor | None = None,
     ) -> torch.Tensor:
         c = self.tau_emb(tau.to(x_tau.dtype))
-        m_pooled = m.mean(dim=1) if m is not None else None
+        m_pooled = None
+        if m is not None and m_pad is None:
+            m_pooled = m.mean(dim=1)
+        elif m is not None:
+            real = (~m_pad).unsqueeze(-1).to(m.dtype)
+            m_pooled = (m * real).sum(1) / real.sum(1)
         if self.m_to_cond is not None:
             c = c + self.m_to_cond(m_pooled)
         h = self.input_proj(x_tau) + self.pos_emb
         for block in self.blocks:
-            h = block(h, c, z, m, m_pooled)
+            h = block(h, c, z, m, m_pooled, m_pad)
         shift, scale = self.final_modulation(c).unsqueeze(1).chunk(2, dim=-1)
         return self.output_proj(self.final_norm(h) * (1 + scale) + shift)
 
@@ -366,6 +397,8 @@ class FlowMatchingDecoder(nn.Module):
         tau: torch.Tensor,
         z: torch.Tensor,
         m: torch.Tensor | None = None,
+        *,
+        m_pad: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``v(X_tau, tau; z, m)``: ``x_tau [B, K, d_a]``, ``tau [B]`` -> ``[B, K, d_a]``."""
         self._check_chunk("x_tau", x_tau)
@@ -374,7 +407,8 @@ class FlowMatchingDecoder(nn.Module):
         if not tau.is_floating_point():
             raise ValueError(f"tau: expected a floating-point tensor, got {tau.dtype}")
         z, m = self._context(z, m, B)
-        return self._velocity(x_tau, tau, z, m)
+        self._check_pad(m_pad, m)
+        return self._velocity(x_tau, tau, z, m, m_pad)
 
     def loss(
         self,
@@ -383,6 +417,8 @@ class FlowMatchingDecoder(nn.Module):
         m: torch.Tensor | None = None,
         pad_mask: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        *,
+        m_pad: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Flow-matching loss of normalized ``actions [B, K, d_a]`` given ``z`` and ``m``.
 
@@ -401,6 +437,7 @@ class FlowMatchingDecoder(nn.Module):
                 raise ValueError(f"pad_mask: expected dtype torch.bool, got {pad_mask.dtype}")
             actions = actions.masked_fill(pad_mask[..., None], 0.0)
         z, m = self._context(z, m, B)  # validate before drawing
+        self._check_pad(m_pad, m)
         noise = torch.randn(
             actions.shape, generator=generator, device=actions.device, dtype=actions.dtype
         )
@@ -416,7 +453,7 @@ class FlowMatchingDecoder(nn.Module):
         if m is not None and self.training and self.memory_dropout > 0:
             keep = torch.rand(B, generator=generator, device=m.device) >= self.memory_dropout
             m = m * keep[:, None, None].to(m.dtype)
-        v = self._velocity(interpolate(noise, actions, tau), tau, z, m)
+        v = self._velocity(interpolate(noise, actions, tau), tau, z, m, m_pad)
         return flow_matching_loss(v, noise, actions, pad_mask)
 
     @torch.no_grad()
@@ -426,6 +463,8 @@ class FlowMatchingDecoder(nn.Module):
         m: torch.Tensor | None = None,
         num_steps: int = 4,
         generator: torch.Generator | None = None,
+        *,
+        m_pad: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """A normalized chunk ``[B, K, d_a]``: ``num_steps`` Euler steps of the flow from noise
         ``[B, K, d_a]`` drawn from ``generator`` (seed it for a reproducible rollout), on the
@@ -435,11 +474,12 @@ class FlowMatchingDecoder(nn.Module):
         z = self._tokens("z", z, None, self.cond_dim)
         B = z.shape[0]
         z, m = self._context(z, m, B)
+        self._check_pad(m_pad, m)
         p = self.output_proj.weight
         noise = torch.randn(
             B, self.horizon, self.action_dim, generator=generator, device=p.device, dtype=p.dtype
         )
-        return euler_sample(lambda x, tau: self._velocity(x, tau, z, m), noise, num_steps)
+        return euler_sample(lambda x, tau: self._velocity(x, tau, z, m, m_pad), noise, num_steps)
 
     def num_parameters(self) -> tuple[int, int]:
         """``(total, trainable)`` parameter counts."""
