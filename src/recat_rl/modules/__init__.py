@@ -1,6 +1,7 @@
 """TensorDict modules: memory cells and the memory stack, the encoder, the decoder, the policy."""
 
 from recat_rl.modules.action_queue import ChunkedActionQueue
+from recat_rl.modules.diffusion_policy import DiffusionPolicy
 from recat_rl.modules.encoder import EncoderConfig, ObservationEncoder
 from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.memory import RecurrentMemory
@@ -10,6 +11,7 @@ from recat_rl.nn.decoder import FlowMatchingDecoder
 
 __all__ = [
     "ChunkedActionQueue",
+    "DiffusionPolicy",
     "EncoderConfig",
     "FlowMatchingDecoder",
     "MemoryCell",

@@ -9,8 +9,10 @@ the K time steps of the chunk with the action dimensions as channels.
   ``step_dim``); the conditioning of every block is ``g = Mish([e, c])``;
 - ``Conv1dBlock``: ``Mish(GroupNorm(Conv1d_k(x)))`` (``k = kernel_size``, same padding);
 - ``ResidualBlock``: ``h = FiLM_g(Conv1dBlock(x))``, ``y = Conv1dBlock(h) + skip(x)``, where
-  ``FiLM_g(h) = (1 + gamma(g)) * h + beta(g)`` per channel (:class:`recat_rl.nn.film.FiLM`, which
-  starts as the identity) and ``skip`` is a 1x1 conv where the width changes;
+  ``FiLM_g(h) = (1 + gamma(g)) * h + beta(g)`` per channel (:class:`recat_rl.nn.film.FiLM`,
+  its projection re-initialised with ``nn.Linear``'s default as in Diffusion Policy, not at the
+  identity: the observation features then get a gradient from the first step) and ``skip`` is a
+  1x1 conv where the width changes;
 - down path: for each width ``dims[i]`` two ResidualBlocks, the output kept as the skip of level
   ``i``, then (not at the last level) a stride-2 conv that halves K;
 - middle: two ResidualBlocks at ``dims[-1]``;
@@ -61,6 +63,7 @@ class ResidualBlock(nn.Module):
         super().__init__()
         self.conv1 = Conv1dBlock(in_channels, out_channels, kernel_size, groups)
         self.film = FiLM(out_channels, cond_dim)
+        self.film.proj.reset_parameters()  # conditioned from the start (FiLM starts at identity)
         self.conv2 = Conv1dBlock(out_channels, out_channels, kernel_size, groups)
         self.skip = (
             nn.Conv1d(in_channels, out_channels, 1)
