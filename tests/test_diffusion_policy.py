@@ -1,6 +1,6 @@
-"""DiffusionPolicy (the paper's DP baseline): U-Net and FiLM, diffusers' DDPM loss and DDIM
-sampling, training, parameter counts, rollouts in a TorchRL collector and the evaluation loop on
-a PyBullet task, overfitting, bad input."""
+"""DiffusionPolicy (the paper's DP and DP-H baselines): U-Net and FiLM, diffusers' DDPM loss and
+DDIM sampling, training, parameter counts, rollouts in a TorchRL collector and the evaluation loop
+on a PyBullet task, the short history's window, overfitting, bad input."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
 from torchrl.collectors import Collector
+from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.envs import make_env
@@ -150,10 +151,18 @@ def test_parameter_counts_are_what_the_policy_claims():
     assert paper.num_parameters()[0] == 104_748_808
     assert paper.encoder.out_dim == 2 * 512 + 64 and paper.decoder.unet.dims == (256, 512, 1024)
     assert paper.queue.execute == 8 and paper.queue.num_steps == 10
+    with torch.device("meta"):
+        paper_h = DiffusionPolicy.from_preset(
+            "paper", action_dim=8, cameras=CAMS, state_dim=8, history=True
+        )
+    assert paper_h.num_parameters()[0] == 213_931_784
+    assert paper_h.decoder.cond_dim == 8 * paper_h.encoder.out_dim
+    assert tiny_policy(history=True).num_parameters()[0] == 3_475_640
 
 
-def test_collector_rollout_replans_every_k_steps_within_the_action_range():
-    policy = tiny_policy(execute=4).eval()
+@pytest.mark.parametrize("history", [None, {"window": 3, "stride": 2}])
+def test_collector_rollout_replans_every_k_steps_within_the_action_range(history):
+    policy = tiny_policy(execute=4, history=history).eval()
     env = make_env("count", num_envs=1, image_size=32, max_steps=20)
     env.append_transform(policy.make_tensordict_primer())
     env.set_seed(0)
@@ -171,6 +180,17 @@ def test_collector_rollout_replans_every_k_steps_within_the_action_range():
     # DDIM clips the clean chunk to [-1, 1], i.e. to [min, max] once un-normalized
     assert (action >= LOW - 1e-5).all() and (action <= HIGH + 1e-5).all()
     assert torch.isfinite(batch[keys.Z]).all() and batch[keys.Z].shape == (24, 144)
+    if history is not None:  # the windows seen step by step are those of one recurrent pass
+        window = batch[keys.HISTORY_FEATURES]
+        assert window.shape == (24, 3, 144) and not window[:2, :2].any()  # before step 0
+        z = batch[keys.Z]
+        assert not window[2, 0].any() and torch.equal(window[2, 1], z[0])
+        assert torch.equal(window[7], z[[3, 5, 7]]) and torch.equal(window[21, 2], z[21])
+        assert not window[21, :2].any()  # the episode restarted at step 20
+        inputs = batch.select(*policy.encoder.in_keys, keys.IS_INIT).unsqueeze(0)
+        with set_recurrent_mode(True), torch.no_grad():
+            policy.history(policy.encoder(inputs))
+        torch.testing.assert_close(inputs[keys.HISTORY_FEATURES][0], window)
 
 
 def test_evaluation_rollouts_take_the_policy_and_are_reproducible():
@@ -190,6 +210,45 @@ def test_evaluation_rollouts_take_the_policy_and_are_reproducible():
 
     x, y, z = rollout(0), rollout(0), rollout(1)
     assert torch.equal(x, y) and not torch.allclose(x, z)
+
+
+def test_dph_action_sees_only_its_window():
+    """DP-H with window 3, stride 2: the chunk sampled at step 7 depends on frames 3, 5, 7 only."""
+    policy = tiny_policy(history={"window": 3, "stride": 2}).eval()
+    base = episodes(B=2, T=8, seed=2)  # row 0: one episode
+
+    def chunk_at_7(step=None):
+        td = base.clone()
+        if step is not None:
+            td[keys.image("side")][0, step] = 255 - td[keys.image("side")][0, step]
+        td = td.select(*policy.encoder.in_keys, keys.IS_INIT)
+        with set_recurrent_mode(True), torch.no_grad():
+            policy.history(policy.encoder(td))
+        z = td[keys.HISTORY_FEATURES][:1, 7]
+        return policy.decoder.sample(z, generator=torch.Generator().manual_seed(0))
+
+    ref = chunk_at_7()
+    for outside in (0, 1, 2, 4, 6):
+        assert torch.equal(chunk_at_7(outside), ref), outside
+    for inside in (3, 5, 7):
+        assert not torch.allclose(chunk_at_7(inside), ref), inside
+
+
+def test_dph_trains_one_step_through_the_window():
+    policy = tiny_policy(history={"window": 3, "stride": 2}, decoder_steps=None).train()
+    batch = episodes(B=2, T=8)
+    loss = policy.loss(batch, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(p.grad is not None for p in policy.parameters())
+    # the last frame's image reaches the loss only through the chunk of step 7 (K=16 pads the
+    # rest); frame 5 also reaches it through the windows of steps 5 and 7
+    with torch.no_grad():
+        a = policy.loss(batch, generator=torch.Generator().manual_seed(0))
+        other = batch.clone()
+        other[keys.image("side")][0, 5] = 0
+        b = policy.loss(other, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(a, b)
 
 
 def test_overfits_one_fixed_batch():

@@ -9,10 +9,17 @@ Structure (a :class:`~tensordict.nn.TensorDictSequential`, the interface of
    (written to ``("recat", "z")``). The paper's DP is conditioned on the images and the
    proprioception only ("conditioned on the current right- and wrist-view images and
    proprioception"): the language instruction is not read.
-2. ``queue`` (:class:`~recat_rl.modules.action_queue.ChunkedActionQueue`, reused with
+2. DP-H only, ``history`` (:class:`~recat_rl.modules.history.ShortHistory`): the features of
+   the last ``W = 8`` frames at stride ``s = 10``, ``z_{t-(W-1)s}, ..., z_{t-s}, z_t`` (zeros for
+   the slots before the episode start), kept as TorchRL recurrent state; the paper's DP-H
+   ("the last eight observations (stride 10), encoded by a shared trainable ResNet-18"): every
+   frame of the window goes through the same encoder as the current one, and the decoder is
+   conditioned on the flattened window ``[B, W * D]``;
+3. ``queue`` (:class:`~recat_rl.modules.action_queue.ChunkedActionQueue`, reused with
    ``m_key=None``): for the rows whose queue is empty the ``decoder`` (:class:`DiffusionDecoder`)
-   samples a K-step chunk by DDIM from noise, conditioned on ``z_t``; the rows execute its first
-   ``k`` actions (DP's ``n_action_steps = 8`` by default), one per control step.
+   samples a K-step chunk by DDIM from noise, conditioned on ``z_t`` (DP-H: on the window); the
+   rows execute its first ``k`` actions (DP's ``n_action_steps = 8`` by default), one per
+   control step.
 
 Diffusion (``diffusers``' schedulers, not hand-written; Diffusion Policy's settings):
 training noise and targets come from a ``DDPMScheduler`` (``T_train = 100`` steps,
@@ -27,8 +34,10 @@ normalizer defaults to ``"min_max"`` (DP's choice) and ``"mean_std"`` is refused
 
 Training (:meth:`DiffusionPolicy.loss`) takes the same ``[B, T]`` episode batches as ReCAT: the
 chunks ``a_t .. a_{t+K-1}`` at ``decoder_steps`` random steps per row with the padding masks of
-:func:`~recat_rl.modules.policy.chunk_targets`; only the frames of those steps are encoded (DP
-has no memory, a chunk depends on its own frame only).
+:func:`~recat_rl.modules.policy.chunk_targets`. DP encodes only the frames of those steps (a
+chunk depends on its own frame only); DP-H encodes every frame and runs the history over each
+row in recurrent mode (one gather), so the gradient reaches the encoder through every frame of
+each window.
 
 Deviations from Chi et al.: one observation frame (``n_obs_steps = 1``; the short history is the
 DP-H extension), no random-crop augmentation.
@@ -40,6 +49,9 @@ Examples:
     (True, True)
     >>> policy.num_parameters()
     (1378880, 1378880)
+    >>> dph = DiffusionPolicy.from_preset("tiny", cameras=("side",), state_dim=9, history=True)
+    >>> dph.history.window, dph.history.stride, dph.decoder.cond_dim == 8 * dph.encoder.out_dim
+    (8, 10, True)
     >>> g = torch.Generator().manual_seed(0)
     >>> policy.decoder.sample(torch.randn(2, policy.encoder.out_dim), generator=g).shape
     torch.Size([2, 16, 8])
@@ -50,13 +62,15 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torchrl.envs import Compose
+from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
+from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.policy import chunk_targets
 from recat_rl.nn.flow_matching import flow_matching_loss
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
@@ -94,8 +108,9 @@ class DiffusionDecoder(nn.Module):
 
     The sampling interface is :class:`~recat_rl.nn.decoder.FlowMatchingDecoder`'s
     (``horizon``, ``action_dim``, ``sample(z, m, num_steps, generator)``), which is what
-    :class:`ChunkedActionQueue` calls; ``num_steps`` counts DDIM steps. DP has no memory path:
-    ``m`` must be ``None``.
+    :class:`ChunkedActionQueue` calls; ``num_steps`` counts DDIM steps. ``z`` is
+    ``[B, cond_dim]`` or a window ``[B, n, D]`` with ``n * D = cond_dim``, flattened (DP-H). DP
+    has no memory path: ``m`` must be ``None``.
 
     Args:
         action_dim: ``d_a``.
@@ -150,6 +165,9 @@ class DiffusionDecoder(nn.Module):
             clip_sample=clip_sample is not None,
             clip_sample_range=1.0 if clip_sample is None else float(clip_sample),
         )
+        # imported here: diffusers takes ~1 s to import, and recat_rl.modules exports this class
+        from diffusers import DDIMScheduler, DDPMScheduler
+
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule)
 
@@ -160,10 +178,14 @@ class DiffusionDecoder(nn.Module):
         """The ``paper``, ``small`` or ``tiny`` U-Net (``DECODER_PRESETS``), overridable."""
         return cls(action_dim, cond_dim, **{**_preset(DECODER_PRESETS, name), **overrides})
 
-    def _check_cond(self, z: torch.Tensor, m: torch.Tensor | None, batch: int | None) -> None:
-        check_shape("z", z, (batch, self.cond_dim), ("B", "cond_dim"))
+    def _cond(self, z: torch.Tensor, m: torch.Tensor | None, batch: int | None) -> torch.Tensor:
+        """Checked ``z`` as ``[B, cond_dim]`` (a window ``[B, n, D]`` flattened)."""
         if m is not None:
             raise ValueError("m: the Diffusion Policy has no memory path; expected None")
+        if isinstance(z, torch.Tensor) and z.dim() == 3:
+            z = z.flatten(1)
+        check_shape("z", z, (batch, self.cond_dim), ("B", "cond_dim = n * D"))
+        return z
 
     def _denoise(self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.unet(x, t.to(x.dtype) / self.num_train_timesteps, z)
@@ -185,7 +207,7 @@ class DiffusionDecoder(nn.Module):
         """
         check_shape("actions", actions, (None, self.horizon, self.action_dim), ("B", "K", "d_a"))
         B = actions.shape[0]
-        self._check_cond(z, m, B)
+        z = self._cond(z, m, B)
         if pad_mask is not None:
             check_shape("pad_mask", pad_mask, (B, self.horizon), ("B", "K"))
             if pad_mask.dtype != torch.bool:
@@ -218,7 +240,7 @@ class DiffusionDecoder(nn.Module):
                 f"num_steps: expected an int in [1, T_train={self.num_train_timesteps}], "
                 f"got {num_steps!r}"
             )
-        self._check_cond(z, m, None)
+        z = self._cond(z, m, None)
         p = next(self.unet.parameters())
         x = torch.randn(
             z.shape[0],
@@ -353,8 +375,10 @@ class DiffusionPolicy(TensorDictSequential):
     ``make_tensordict_primer``, ``num_parameters``, ``summary``.
 
     Args:
-        encoder: the observation encoder (its ``out_dim`` is the decoder's ``cond_dim``).
+        encoder: the observation encoder (its ``out_dim`` is the decoder's ``cond_dim``, times
+            the window with a history).
         decoder: the diffusion decoder.
+        history: the DP-H window over the encoder's features (``None``: DP).
         normalizer: action statistics (default: unfitted, ``"min_max"``).
         execute: k, actions executed per chunk before replanning.
         num_steps: DDIM steps per sampled chunk.
@@ -365,25 +389,36 @@ class DiffusionPolicy(TensorDictSequential):
         self,
         encoder: DPObservationEncoder,
         decoder: DiffusionDecoder,
+        history: ShortHistory | None = None,
         normalizer: ActionNormalizer | None = None,
         *,
         execute: int = 8,
         num_steps: int = 10,
         decoder_steps: int | None = 16,
     ) -> None:
-        if encoder.out_dim != decoder.cond_dim:
+        window = 1 if history is None else history.window
+        if history is not None and history.width != encoder.out_dim:
+            raise ValueError(
+                f"history: width={history.width} differs from the encoder's out_dim={encoder.out_dim}"
+            )
+        if encoder.out_dim * window != decoder.cond_dim:
             raise ValueError(
                 f"decoder: cond_dim={decoder.cond_dim} differs from the encoder's "
-                f"out_dim={encoder.out_dim}"
+                f"out_dim={encoder.out_dim} x window={window}"
             )
         if decoder_steps is not None and (not isinstance(decoder_steps, int) or decoder_steps < 1):
             raise ValueError(f"decoder_steps: expected an int >= 1 or None, got {decoder_steps!r}")
         normalizer = normalizer or ActionNormalizer(decoder.action_dim, mode="min_max")
         queue = ChunkedActionQueue(
-            decoder, normalizer, execute=execute, num_steps=num_steps, m_key=None
+            decoder,
+            normalizer,
+            execute=execute,
+            num_steps=num_steps,
+            z_key=encoder.out_keys[0] if history is None else history.out_key,
+            m_key=None,
         )
-        super().__init__(encoder, queue)
-        self.encoder, self.queue = encoder, queue
+        super().__init__(*[m for m in (encoder, history, queue) if m is not None])
+        self.encoder, self.history, self.queue = encoder, history, queue
         self.decoder_steps = decoder_steps
 
     @property
@@ -402,7 +437,7 @@ class DiffusionPolicy(TensorDictSequential):
         action_dim: int = 8,
         cameras: Sequence[str] = ("side", "wrist"),
         state_dim: int = 8,
-        history: None = None,
+        history: bool | Mapping | None = None,
         encoder_options: Mapping | None = None,
         decoder_options: Mapping | None = None,
         **policy_options,
@@ -410,17 +445,22 @@ class DiffusionPolicy(TensorDictSequential):
         """The ``paper`` (ResNet-18 width 64 per camera at 224 px, U-Net ``(256, 512, 1024)``),
         ``small`` or ``tiny`` DP (``ENCODER_PRESETS`` / ``DECODER_PRESETS``), any part
         overridden by ``encoder_options`` / ``decoder_options``; ``policy_options`` go to the
-        constructor. ``history``: the DP-H short history (not wired yet: only ``None``)."""
-        if history is not None:
-            raise ValueError(
-                "history: DP-H (the short observation history) is not wired yet; expected None"
-            )
+        constructor. ``history``: DP-H, ``True`` (the paper's window: 8 frames at stride 10) or
+        options of :class:`ShortHistory` (``window``, ``stride``); ``None`` / ``False``: DP."""
         enc = {**_preset(ENCODER_PRESETS, name), **dict(encoder_options or {})}
         encoder = DPObservationEncoder(cameras, state_dim, **enc)
+        hist = None
+        if history is not None and history is not False:
+            options = dict(history) if isinstance(history, Mapping) else {}
+            hist = ShortHistory(encoder.out_dim, **options, in_key=encoder.out_keys[0])
+        window = 1 if hist is None else hist.window
         decoder = DiffusionDecoder.from_preset(
-            name, action_dim=action_dim, cond_dim=encoder.out_dim, **dict(decoder_options or {})
+            name,
+            action_dim=action_dim,
+            cond_dim=encoder.out_dim * window,
+            **dict(decoder_options or {}),
         )
-        return cls(encoder, decoder, **policy_options)
+        return cls(encoder, decoder, hist, **policy_options)
 
     def num_parameters(self) -> tuple[int, int]:
         """``(total, trainable)`` parameter counts."""
@@ -431,10 +471,11 @@ class DiffusionPolicy(TensorDictSequential):
         """One line: parts, widths and parameter counts."""
         total, trainable = self.num_parameters()
         net = self.encoder.vision[0]
+        hist = "none" if self.history is None else f"{self.history.window}@{self.history.stride}"
         return (
             f"DiffusionPolicy(cameras={len(self.encoder.cameras)} x ResNet18(width={net.width}), "
             f"z={self.encoder.out_dim}, unet={self.decoder.unet.dims}, K={self.decoder.horizon}, "
-            f"k={self.queue.execute}, DDIM steps={self.queue.num_steps}): "
+            f"k={self.queue.execute}, DDIM steps={self.queue.num_steps}, history={hist}): "
             f"{total / 1e6:.2f}M params, {trainable / 1e6:.2f}M trainable"
         )
 
@@ -442,9 +483,12 @@ class DiffusionPolicy(TensorDictSequential):
         """Seed the sampling noise."""
         self.queue.seed(seed)
 
-    def make_tensordict_primer(self):
-        """The action queue's primer (DP has no other state)."""
-        return self.queue.make_tensordict_primer()
+    def make_tensordict_primer(self) -> Compose:
+        """Primers of the history window (DP-H) and of the action queue."""
+        primers = [self.queue.make_tensordict_primer()]
+        if self.history is not None:
+            primers.insert(0, self.history.make_tensordict_primer())
+        return Compose(*primers)
 
     def _check_normalization(self, mode: str | None = None) -> None:
         """``mode`` (default: the normalizer's) must map actions into DDIM's clip range."""
@@ -499,9 +543,16 @@ class DiffusionPolicy(TensorDictSequential):
                 scores = scores.masked_fill(~valid.reshape(B, T), -1.0)
             steps = scores.topk(self.decoder_steps, dim=1).indices
         rows = torch.arange(B, device=actions.device).unsqueeze(-1)
-        flat = (rows * T + steps).flatten()
-        frames = batch.select(*self.encoder.in_keys).reshape(-1)[flat]
-        z = self.encoder(frames).get(self.encoder.out_keys[0])
+        if self.history is None:  # encode the frames of the sampled steps only
+            frames = batch.select(*self.encoder.in_keys).reshape(-1)[(rows * T + steps).flatten()]
+            z = self.encoder(frames).get(self.encoder.out_keys[0])
+        else:  # every frame, then each row's windows in one recurrent pass
+            td = batch.select(
+                *self.encoder.in_keys, keys.IS_INIT, *self.history.state_keys(), strict=False
+            )
+            with set_recurrent_mode(True):
+                self.history(self.encoder(td))
+            z = td.get(self.history.out_key)[rows, steps].flatten(0, 1)
         target = self.normalizer.normalize(chunks[rows, steps].flatten(0, 1))
         return self.decoder.loss(
             target, z, pad_mask=pad[rows, steps].flatten(0, 1), generator=generator
