@@ -40,7 +40,9 @@ from tensordict.utils import NestedKey
 from torchrl.envs import ExcludeTransform
 
 from recat_rl import keys
+from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.memory_cell import MemoryCell
+from recat_rl.modules.retrieval import GatedRetrievalMemory
 from recat_rl.nn import count_parameters, match_width
 from recat_rl.nn.memory_stack import MemoryStack
 
@@ -108,6 +110,7 @@ class RecurrentMemory(MemoryCell):
         attention_block: int | None = 3,
         d_state: int | None = None,
         max_context: int | None = None,
+        ffn_blocks: Sequence[int] | None = None,
         **kwargs,
     ) -> RecurrentMemory:
         """The paper's memory (``"paper"``) or its CPU-sized twin (``"small"``).
@@ -118,6 +121,8 @@ class RecurrentMemory(MemoryCell):
             attention_block: 0-based index of the causal attention block, ``None`` for none.
             d_state: Mamba-2 state width (the paper's sweep: 32, 64, 128, 256).
             max_context: KV-cache length of the attention block.
+            ffn_blocks: 0-based indices of the blocks with an FFN (default: the attention block,
+                if any; give it to keep the FFN where the attention block was, or to have none).
         """
         if name not in PRESETS:
             raise ValueError(f"name: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
@@ -135,7 +140,12 @@ class RecurrentMemory(MemoryCell):
             same_layout = mamba2 if rule == "mamba3" else {}  # Mamba-3 keeps d_state, head_dim
             options[rule] = match_width(rule, d_model, budget, **same_layout)
         layers = ["attention" if i == attention_block else rule for i in range(num_blocks)]
-        return cls(d_model, layers, options=options, **kwargs)
+        if ffn_blocks is None:
+            ffn_blocks = () if attention_block is None else (attention_block,)
+        if any(not 0 <= i < num_blocks for i in ffn_blocks):
+            raise ValueError(f"ffn_blocks: expected indices in [0, {num_blocks}), got {ffn_blocks}")
+        ffn = [i in ffn_blocks for i in range(num_blocks)]
+        return cls(d_model, layers, ffn, options=options, **kwargs)
 
     def cache_keys(self, *, include_next: bool = True) -> list[tuple[str, ...]]:
         """The state keys of every attention block's KV cache (and their ``"next"`` twins)."""
@@ -150,3 +160,91 @@ class RecurrentMemory(MemoryCell):
         """A transform that drops the KV cache: the collector's ``postproc`` (or apply it to a
         batch before ``replay_buffer.extend``) so the cache never reaches storage."""
         return ExcludeTransform(*self.cache_keys())
+
+
+MEMORY_KINDS = (
+    "recat",
+    "none",
+    "lstm",
+    "gru",
+    "attention_only",
+    "recurrent_only",
+    "short_history",
+    "gated_retrieval",
+)
+
+
+def build_memory(
+    kind: str,
+    preset: str,
+    width: int,
+    *,
+    rule: str = "mamba2",
+    num_blocks: int = 6,
+    d_state: int | None = None,
+    history_window: int = 8,
+    history_stride: int = 10,
+    retrieval_capacity: int = 32,
+    retrieval_every: int = 10,
+) -> RecurrentMemory | ShortHistory | GatedRetrievalMemory | None:
+    """The memory of each baseline of the paper's comparisons, one name each (``MEMORY_KINDS``).
+
+    Every :class:`RecurrentMemory` kind has ``num_blocks`` blocks of the preset's width and an
+    FFN in block ``a = num_blocks // 2`` (the paper's block 4 of 6), where ``"recat"`` has its
+    causal attention block:
+
+    * ``"recat"``: ``rule`` in every block but ``a``, causal attention in ``a`` (the paper);
+    * ``"recurrent_only"``: ``rule`` in every block (no attention);
+    * ``"attention_only"``: causal attention in every block (the preset's attention options;
+      not parameter-matched: an attention block is smaller than a Mamba-2 block);
+    * ``"lstm"`` / ``"gru"``: a one-layer LSTM / GRU in every block, each at the parameter count
+      of the Mamba-2 block it replaces. These are :class:`~recat_rl.nn.rnn.LSTMMixer` /
+      ``GRUMixer``, which wrap ``torch.nn.LSTM`` / ``torch.nn.GRU`` (the same cuDNN module that
+      TorchRL's :class:`~torchrl.modules.LSTMModule` wraps), not ``LSTMModule`` itself: the
+      stack needs the mixer contract. ``make_memory_cell("lstm", ...)`` gives TorchRL's own
+      module as a single cell;
+    * ``"short_history"``: :class:`ShortHistory` (``history_window`` frames at
+      ``history_stride``; no parameters), the decoder attends to the window;
+    * ``"gated_retrieval"``: :class:`GatedRetrievalMemory` (``retrieval_capacity`` slots,
+      written every ``retrieval_every`` steps);
+    * ``"none"``: ``None`` (the decoder sees only ``z``).
+
+    ``rule``, ``num_blocks`` and ``d_state`` apply to the stack kinds only; elsewhere the
+    defaults are required, so that a sweep value is never silently ignored.
+
+    Examples:
+        >>> build_memory("recurrent_only", "tiny", 64, num_blocks=2).mixer.layers
+        ('mamba2', 'mamba2')
+        >>> build_memory("short_history", "tiny", 64).out_keys[0]
+        ('recat', 'history', 'features')
+    """
+    if kind not in MEMORY_KINDS:
+        raise ValueError(f"memory: unknown kind {kind!r}; expected one of {list(MEMORY_KINDS)}")
+    stack = kind in ("recat", "recurrent_only", "attention_only", "lstm", "gru")
+    fixed = {"rule": (rule, "mamba2")} if kind not in ("recat", "recurrent_only") else {}
+    if not stack:
+        fixed |= {"num_blocks": (num_blocks, 6), "d_state": (d_state, None)}
+    for name, (value, default) in fixed.items():
+        if value != default:
+            raise ValueError(
+                f"{name}: {value!r} has no effect on memory={kind!r}; expected the default "
+                f"{default!r} (it applies to memory='recat' / 'recurrent_only')"
+            )
+    if kind == "none":
+        return None
+    if kind == "short_history":
+        return ShortHistory(width, history_window, history_stride)
+    if kind == "gated_retrieval":
+        heads = PRESETS[preset]["attention"]["num_heads"] if preset in PRESETS else 4
+        return GatedRetrievalMemory(width, retrieval_capacity, retrieval_every, num_heads=heads)
+    middle = num_blocks // 2
+    layout = {
+        "recat": dict(rule=rule, attention_block=middle),
+        "recurrent_only": dict(rule=rule, attention_block=None),
+        "attention_only": dict(rule="attention", attention_block=None),
+        "lstm": dict(rule="lstm", attention_block=None),
+        "gru": dict(rule="gru", attention_block=None),
+    }[kind]
+    return RecurrentMemory.from_preset(
+        preset, num_blocks=num_blocks, d_state=d_state, ffn_blocks=(middle,), **layout
+    )

@@ -9,7 +9,13 @@ step semantics"):
 3. ``queue`` (:class:`ChunkedActionQueue`): for the rows whose queue is empty (or that start an
    episode) the ``decoder`` samples a K-step chunk with N Euler steps; every row emits one action.
 
-``memory=None`` builds the memoryless baseline (the decoder sees only ``z``).
+``memory=None`` builds the memoryless baseline (the decoder sees only ``z``). The memory slot
+takes any recurrent TensorDict module that reads ``z``, ``"is_init"`` and its state keys and has
+``state_keys()`` and ``make_tensordict_primer()``; the decoder is conditioned on its first out
+key: ``("recat", "m")`` of :class:`RecurrentMemory` or :class:`GatedRetrievalMemory` (one token),
+or the ``[W, D]`` window ``("recat", "history", "features")`` of :class:`ShortHistory` (W
+tokens; the slots before the episode start are zeros). :func:`recat_rl.modules.memory.build_memory`
+names every baseline.
 
 Training (:meth:`ReCATPolicy.loss`) takes ``[B, T]`` episode batches in TorchRL's recurrent
 mode: the encoder runs in parallel over time, the memory as one causal scan (``is_init`` resets
@@ -33,14 +39,14 @@ from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import Compose, TensorDictPrimer
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.encoder import ObservationEncoder
-from recat_rl.modules.memory import RecurrentMemory
+from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
 from recat_rl.nn.decoder import FlowMatchingDecoder
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.ops._checks import segment_ids
@@ -83,7 +89,7 @@ class ReCATPolicy(TensorDictSequential):
     def __init__(
         self,
         encoder: ObservationEncoder,
-        memory: RecurrentMemory | None,
+        memory: TensorDictModuleBase | None,
         decoder: FlowMatchingDecoder,
         normalizer: ActionNormalizer | None = None,
         *,
@@ -97,7 +103,7 @@ class ReCATPolicy(TensorDictSequential):
             normalizer,
             execute=execute,
             num_steps=num_steps,
-            m_key=keys.M if memory is not None else None,
+            m_key=memory.out_keys[0] if memory is not None else None,
         )
         super().__init__(*[m for m in (encoder, memory, queue) if m is not None])
         self.encoder, self.memory, self.queue = encoder, memory, queue
@@ -120,22 +126,34 @@ class ReCATPolicy(TensorDictSequential):
         action_dim: int = 8,
         cameras: Sequence[str] = ("side", "wrist"),
         state_dim: int = 8,
-        memory: bool | Mapping = True,
+        memory: bool | str | Mapping = True,
+        memory_options: Mapping | None = None,
         encoder_options: Mapping | None = None,
         decoder_options: Mapping | None = None,
         **policy_options,
     ) -> ReCATPolicy:
-        """The ``paper`` or ``small`` policy. ``memory``: ``True`` (the preset's memory),
-        ``False`` (memoryless baseline) or options for :meth:`RecurrentMemory.from_preset`."""
+        """The ``paper``, ``small`` or ``tiny`` policy.
+
+        ``memory``: ``True`` (the preset's memory), ``False`` (memoryless baseline), options for
+        :meth:`RecurrentMemory.from_preset`, or a kind of
+        :func:`~recat_rl.modules.memory.build_memory` (``MEMORY_KINDS``) with its
+        ``memory_options``."""
         encoder = ObservationEncoder.from_preset(
             name, cameras=cameras, state_dim=state_dim, **dict(encoder_options or {})
         )
-        mem = None
-        if memory is not False:
+        width = encoder.config.width
+        if isinstance(memory, str):
+            if memory not in MEMORY_KINDS:
+                raise ValueError(
+                    f"memory: unknown kind {memory!r}; expected one of {list(MEMORY_KINDS)}"
+                )
+            mem = build_memory(memory, name, width, **dict(memory_options or {}))
+        elif memory is False:
+            mem = None
+        else:
             mem = RecurrentMemory.from_preset(
                 name, **(dict(memory) if isinstance(memory, Mapping) else {})
             )
-        width = encoder.config.width
         decoder = FlowMatchingDecoder.from_preset(
             name,
             action_dim=action_dim,
@@ -153,7 +171,10 @@ class ReCATPolicy(TensorDictSequential):
     def summary(self) -> str:
         """One line: parts, widths and parameter counts."""
         total, trainable = self.num_parameters()
-        mem = "none" if self.memory is None else "+".join(self.memory.mixer.layers)
+        if isinstance(self.memory, RecurrentMemory):
+            mem = "+".join(self.memory.mixer.layers)
+        else:
+            mem = "none" if self.memory is None else type(self.memory).__name__
         return (
             f"ReCATPolicy(z={self.encoder.config.width}, memory={mem}, "
             f"K={self.decoder.horizon}, k={self.queue.execute}, N={self.queue.num_steps}, "
@@ -220,7 +241,8 @@ class ReCATPolicy(TensorDictSequential):
             steps = scores.topk(self.decoder_steps, dim=1).indices
         rows = torch.arange(B, device=actions.device).unsqueeze(-1)
         z = td.get(keys.Z)[rows, steps].flatten(0, 1)
-        m = td.get(keys.M)[rows, steps].flatten(0, 1) if self.memory is not None else None
+        m_key = self.queue.m_key
+        m = td.get(m_key)[rows, steps].flatten(0, 1) if m_key is not None else None
         target = self.normalizer.normalize(chunks[rows, steps].flatten(0, 1))
         return self.decoder.loss(
             target, z, m, pad_mask=pad[rows, steps].flatten(0, 1), generator=generator

@@ -82,7 +82,7 @@ class GatedRetrieval(nn.Module):
         if self.training:
             u = torch.rand_like(logit).clamp(1e-6, 1 - 1e-6)
             soft = torch.sigmoid((logit + u.log() - (-u).log1p()) / self.temperature)
-            g = (soft > 0.5).to(soft.dtype) + soft - soft.detach()
+            g = (soft > 0.5).to(soft.dtype) + (soft - soft.detach())  # exactly 0 or 1
         else:
             g = (logit > 0).to(logit.dtype)
         return (g * r).reshape(*lead, D), g.reshape(*lead, 1)

@@ -9,9 +9,11 @@
   checkpoint (EMA weights when present).
 
 Examples:
-    >>> cfg = PolicyConfig(preset="small", memory=False)
+    >>> cfg = PolicyConfig(preset="tiny", memory="none")
     >>> cfg.build().memory is None
     True
+    >>> PolicyConfig.from_dict({"memory": False}).memory  # config.json files before the kinds
+    'none'
 """
 
 from __future__ import annotations
@@ -28,24 +30,55 @@ from tensordict import NonTensorStack, TensorDictBase, pad_sequence
 from recat_rl import keys
 from recat_rl.data.dataset import EPISODE_KEY, dataset_stats
 from recat_rl.data.episodes import merged_storage
+from recat_rl.modules.diffusion_policy import DiffusionPolicy
+from recat_rl.modules.memory import MEMORY_KINDS
 from recat_rl.modules.policy import ReCATPolicy
 from recat_rl.training.checkpoint import load_checkpoint, write_json_atomic
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.trainer import Trainer
 
+POLICIES = ("recat", "diffusion")
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """What builds a :class:`ReCATPolicy` (saved with every checkpoint)."""
+    """What builds a :class:`ReCATPolicy` (saved with every checkpoint).
 
+    Every baseline and sweep of the paper's comparisons is one field away (named sets of
+    overrides: :data:`recat_rl.training.methods.METHODS`). ``memory`` also takes ``True`` /
+    ``False`` (``"recat"`` / ``"none"``), as older code and ``config.json`` files give it.
+    """
+
+    policy: str = "recat"
+    """the policy family: recat (encoder, memory, flow-matching decoder) or diffusion (Chi et al.'s
+    Diffusion Policy; memory none = DP, short_history = DP-H; it keeps its own k = 8, 10 DDIM
+    steps and min_max normalization, so execute / num_steps / normalization apply to recat)"""
     preset: str = "small"
     """``tiny`` (tests, CPU demo), ``small`` (CPU-sized) or ``paper``"""
-    memory: bool = True
-    """with the recurrent memory (False: the memoryless baseline)"""
+    memory: str = "recat"
+    """memory kind: recat, none, lstm, gru, attention_only, recurrent_only, short_history,
+    gated_retrieval (see recat_rl.modules.memory.build_memory)"""
     memory_rule: str = "mamba2"
-    """update rule of the recurrent memory blocks (parameters matched to Mamba-2)"""
+    """update rule of the recurrent blocks of recat / recurrent_only (parameters matched to
+    Mamba-2): mamba2, mamba3, gated_deltanet, gated_deltanet2"""
+    memory_blocks: int = 6
+    """memory depth (the paper's sweep: 2 vs 6); the attention block is block memory_blocks // 2"""
+    d_state: int | None = None
+    """Mamba-2 state width (the paper's sweep: 32, 64, 128, 256; default: the preset's)"""
     conditioning: str = "cross_attention"
     """how m enters the decoder: cross_attention, late_fusion, adaln, scale, gate"""
+    memory_dropout: float = 0.0
+    """probability of zeroing m per training sample (the paper's memory-dropout variant)"""
+    frame_encoder: str | None = None
+    """frame-encoder mixer pattern: hybrid, transformer or ssm (default: the preset's hybrid)"""
+    history_window: int = 8
+    """short_history: frames in the window (the current one included)"""
+    history_stride: int = 10
+    """short_history: control steps between two frames of the window"""
+    retrieval_capacity: int = 32
+    """gated_retrieval: slots of the FIFO store of past features"""
+    retrieval_every: int = 10
+    """gated_retrieval: write z to the store every this many steps"""
     action_dim: int = 8
     state_dim: int = 8
     cameras: tuple[str, ...] = ("side", "wrist")
@@ -60,16 +93,54 @@ class PolicyConfig:
     normalization: str = "mean_std"
     """action normalization: mean_std, min_max or quantile"""
 
-    def build(self) -> ReCATPolicy:
+    def __post_init__(self) -> None:
+        if isinstance(self.memory, bool):  # the field was a bool before the memory kinds
+            object.__setattr__(self, "memory", "recat" if self.memory else "none")
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy: unknown {self.policy!r}; expected one of {list(POLICIES)}")
+        if self.memory not in MEMORY_KINDS:
+            raise ValueError(
+                f"memory: unknown kind {self.memory!r}; expected one of {list(MEMORY_KINDS)}"
+            )
+        if self.policy == "diffusion" and self.memory not in ("none", "short_history"):
+            raise ValueError(
+                "memory: policy='diffusion' takes 'none' (DP) or 'short_history' (DP-H), got "
+                f"{self.memory!r}"
+            )
+        if self.memory == "none" and (
+            self.conditioning != "cross_attention" or self.memory_dropout
+        ):
+            raise ValueError(
+                "conditioning / memory_dropout: memory='none' has no memory path; expected the "
+                f"defaults, got conditioning={self.conditioning!r}, "
+                f"memory_dropout={self.memory_dropout}"
+            )
+
+    def build(self) -> ReCATPolicy | DiffusionPolicy:
+        if self.policy == "diffusion":
+            return self._build_diffusion()
         enc = {} if self.image_size is None else {"image_size": self.image_size}
-        mem = {"rule": self.memory_rule} if self.memory else False
-        dec = {"conditioning": self.conditioning} if self.memory else {}
+        if self.frame_encoder is not None:
+            enc["pattern"] = self.frame_encoder
+        options = dict(
+            rule=self.memory_rule,
+            num_blocks=self.memory_blocks,
+            d_state=self.d_state,
+            history_window=self.history_window,
+            history_stride=self.history_stride,
+            retrieval_capacity=self.retrieval_capacity,
+            retrieval_every=self.retrieval_every,
+        )
+        dec = {}
+        if self.memory != "none":
+            dec = {"conditioning": self.conditioning, "memory_dropout": self.memory_dropout}
         policy = ReCATPolicy.from_preset(
             self.preset,
             action_dim=self.action_dim,
             cameras=self.cameras,
             state_dim=self.state_dim,
-            memory=mem,
+            memory=self.memory,
+            memory_options=options,
             encoder_options=enc,
             decoder_options=dec,
             execute=self.execute,
@@ -78,6 +149,20 @@ class PolicyConfig:
         )
         policy.normalizer.mode = self.normalization
         return policy
+
+    def _build_diffusion(self) -> DiffusionPolicy:
+        history = None
+        if self.memory == "short_history":
+            history = {"window": self.history_window, "stride": self.history_stride}
+        return DiffusionPolicy.from_preset(
+            self.preset,
+            action_dim=self.action_dim,
+            cameras=self.cameras,
+            state_dim=self.state_dim,
+            history=history,
+            encoder_options={} if self.image_size is None else {"image_size": self.image_size},
+            decoder_steps=self.decoder_steps,
+        )
 
     def to_dict(self) -> dict:
         """JSON-ready (tuples as lists), as saved in ``config.json``."""
@@ -91,6 +176,8 @@ class PolicyConfig:
             raise ValueError(f"policy config: unknown fields {unknown}; expected {sorted(known)}")
         data = dict(data)
         data["cameras"] = tuple(data.get("cameras", cls.cameras))
+        if isinstance(data.get("memory"), bool):  # config.json written before the memory kinds
+            data["memory"] = "recat" if data["memory"] else "none"
         return cls(**data)
 
 
