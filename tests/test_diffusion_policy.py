@@ -16,6 +16,9 @@ from recat_rl.evaluation.rollout import run_episodes
 from recat_rl.modules.diffusion_policy import DiffusionDecoder, DiffusionPolicy
 from recat_rl.nn.film import FiLM
 from recat_rl.nn.unet1d import ConditionalUnet1D
+from recat_rl.training.checkpoint import load_checkpoint
+from recat_rl.training.config import TrainConfig
+from recat_rl.training.trainer import Trainer
 
 CAMS, STATE_DIM, ACTION_DIM = ("side", "wrist"), 8, 8
 LOW, HIGH = -torch.ones(ACTION_DIM) * 0.5, torch.ones(ACTION_DIM) * 2.0
@@ -249,6 +252,24 @@ def test_dph_trains_one_step_through_the_window():
         other[keys.image("side")][0, 5] = 0
         b = policy.loss(other, generator=torch.Generator().manual_seed(0))
     assert not torch.equal(a, b)
+
+
+def test_trainer_fits_dph_and_its_checkpoint_rebuilds_the_policy(tmp_path):
+    policy = tiny_policy(history={"window": 2, "stride": 3}, decoder_steps=4)
+    cfg = TrainConfig(steps=2, warmup_steps=1, out_dir=str(tmp_path), device="cpu", log_every=1)
+    summary = Trainer(policy, policy.loss, lambda step, g: episodes(seed=step), cfg).fit()
+    assert summary["step"] == 2 and torch.isfinite(torch.tensor(summary["loss"]))
+    ckpt = load_checkpoint(tmp_path)
+    fresh = DiffusionPolicy.from_preset(
+        "tiny", action_dim=8, cameras=CAMS, state_dim=8, history={"window": 2, "stride": 3}
+    )
+    fresh.load_state_dict(ckpt.state_dict)
+    assert fresh.normalizer.fitted and torch.equal(fresh.normalizer.max, HIGH)
+    z = torch.randn(2, 2, 144)
+    sample = [
+        p.decoder.sample(z, generator=torch.Generator().manual_seed(0)) for p in (policy, fresh)
+    ]
+    torch.testing.assert_close(sample[0], sample[1])
 
 
 def test_overfits_one_fixed_batch():
