@@ -2,6 +2,7 @@
 
 import pickle
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -115,3 +116,39 @@ def test_parallel_env_runs_in_worker_processes():
     assert td.batch_size == (2, 2) and td["next", "scoops"].shape == (2, 2, 1)
     assert td["language_instruction"][0][0].startswith("transfer two scoops")
     env.close()
+
+
+@pytest.mark.parametrize("task", ["count", "timer", "pick_place"])
+def test_layout_seed_fixes_the_scene(task):
+    names = {"count": "pot_xy", "timer": "stove_xy", "pick_place": "cube_xy"}
+    env = gym.make(TASKS[task], render_images=False, layout_seed=3).unwrapped
+    try:
+        xy = []
+        for seed in range(3):
+            env.reset(seed=seed)
+            xy.append(getattr(env, names[task]).tolist())
+        assert xy[0] == xy[1] == xy[2]
+        free = gym.make(TASKS[task], render_images=False).unwrapped
+        free.reset(seed=0)
+        first = getattr(free, names[task]).tolist()
+        free.reset(seed=1)
+        assert getattr(free, names[task]).tolist() != first  # random scenes without it
+        free.close()
+    finally:
+        env.close()
+
+
+def test_layout_seed_keeps_the_recall_cue_random_and_clear_of_the_plate():
+    from recat_rl.envs.recall import RecallEnv
+
+    env = RecallEnv(render_images=False, layout_seed=0)
+    starts, plates = [], []
+    for seed in range(6):
+        env.reset(seed=seed)
+        starts.append(tuple(env.start_xy))
+        plates.append(tuple(env.plate_xy))
+        assert np.linalg.norm(env.start_xy - env.plate_xy) >= 0.2
+    env.close()
+    assert len(set(plates)) == 1 and len(set(starts)) == 6
+    with pytest.raises(ValueError, match="layout_seed"):
+        RecallEnv(render_images=False, layout_seed=-1)

@@ -53,7 +53,7 @@ class CollectConfig:
     """Options of ``recat-rl collect``."""
 
     task: str = "count"
-    """task: count, timer, recall or pick_place"""
+    """task: count, timer, recall, pick_place, or maniskill:<env id> (e.g. maniskill:RecatCount-v1)"""
     episodes: int = 50
     """number of episodes to have in ``out`` at the end"""
     out: str | None = None
@@ -66,6 +66,8 @@ class CollectConfig:
     """instruction (default: the task's default, e.g. two scoops)"""
     render_images: bool = True
     """render the cameras (False: zero images, fast)"""
+    layout_seed: int | None = None
+    """fix the scene (the same object positions in every episode, the task's cue aside)"""
     keep_failures: bool = False
     """also store episodes in which the expert failed"""
     progress: bool = True
@@ -86,6 +88,8 @@ def _env_options(config: CollectConfig) -> dict:
     options = {"image_size": config.image_size, "render_images": config.render_images}
     if config.instruction is not None:
         options["instruction"] = config.instruction
+    if config.layout_seed is not None:
+        options["layout_seed"] = config.layout_seed
     return options
 
 

@@ -19,6 +19,9 @@ and updates its stage fields after each control step. The base class fixes the i
 With ``render_images=False`` the images are all zeros (same spaces), for fast state-only runs.
 ``reset(options={"instruction": ...})`` switches the instruction for one episode; other option
 keys are task layout overrides (documented per task) for constructed test cases.
+``layout_seed`` fixes the scene: the same object positions at every reset, except the task's
+memory cue (:attr:`PandaTaskEnv.cue_positions`, e.g. the sponge's start), for demonstrations
+where what varies is only what the policy must remember (and the expert's timing).
 
 Examples:
     >>> from recat_rl.envs.pick_place import PickPlaceEnv
@@ -42,6 +45,7 @@ import numpy as np
 import pybullet as p
 
 from recat_rl.envs._assets import add_box
+from recat_rl.envs._layout import XY_HIGH, XY_LOW, sample_layout
 from recat_rl.envs.camera import CAMERAS, side_image, wrist_image
 from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW, HOME, MAX_WIDTH, Panda
 
@@ -54,6 +58,8 @@ class PandaTaskEnv(gym.Env, abc.ABC):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 15}
     task: ClassVar[str] = ""
     stage_fields: ClassVar[dict[str, type]] = {}
+    cue_positions: ClassVar[tuple[str, ...]] = ()
+    """layout names that stay random under ``layout_seed`` (the memory cue of the task)"""
 
     def __init__(
         self,
@@ -63,6 +69,7 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         control_hz: float = 15.0,
         max_steps: int | None = None,
         render_mode: str | None = None,
+        layout_seed: int | None = None,
     ) -> None:
         if not isinstance(image_size, int) or not 16 <= image_size <= 512:
             raise ValueError(f"image_size: expected an int in [16, 512], got {image_size!r}")
@@ -75,6 +82,11 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
             raise ValueError(f"max_steps: expected a positive int or None, got {max_steps!r}")
         self._max_steps = max_steps
+        if layout_seed is not None and (not isinstance(layout_seed, int) or layout_seed < 0):
+            raise ValueError(
+                f"layout_seed: expected a non-negative int or None, got {layout_seed!r}"
+            )
+        self.layout_seed = layout_seed
         self.render_mode = render_mode
         self.default_instruction = instruction or self.make_instruction()
         self.parse_instruction(self.default_instruction)  # fail early on a bad instruction
@@ -142,6 +154,28 @@ class PandaTaskEnv(gym.Env, abc.ABC):
 
     def position(self, body: int) -> np.ndarray:
         return np.array(p.getBasePositionAndOrientation(body, physicsClientId=self.client)[0])
+
+    def sample_layout(
+        self,
+        spacing: dict[str, float],
+        given: dict[str, Any],
+        low: tuple[float, float] = XY_LOW,
+        high: tuple[float, float] = XY_HIGH,
+    ) -> dict[str, np.ndarray]:
+        """Object positions for :meth:`build_scene` (see :func:`~recat_rl.envs._layout.sample_layout`).
+
+        With ``layout_seed`` the scene is the same at every reset: the positions are drawn from a
+        generator seeded with ``layout_seed``, except the task's :attr:`cue_positions` (what the
+        policy must remember, e.g. the sponge's start), which stay random, drawn last and kept
+        at the largest spacing from the fixed ones.
+        """
+        if self.layout_seed is None:
+            return sample_layout(self.np_random, spacing, given, low, high)
+        fixed = {k: d for k, d in spacing.items() if k not in self.cue_positions}
+        scene = sample_layout(np.random.default_rng(self.layout_seed), fixed, given, low, high)
+        widest = max(spacing.values())
+        cues = {k: widest for k in spacing if k in self.cue_positions}
+        return sample_layout(self.np_random, {**fixed, **cues}, {**scene, **given}, low, high)
 
     def box(self, half, pos, rgba, mass=0.0) -> int:
         return add_box(self.client, half, pos, rgba, mass)

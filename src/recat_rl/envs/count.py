@@ -34,7 +34,6 @@ import numpy as np
 import pybullet as p
 
 from recat_rl.envs._assets import add_cylinder
-from recat_rl.envs._layout import sample_layout
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.instructions import number_word, parse_number
 from recat_rl.envs.robot import HOME
@@ -78,7 +77,7 @@ class CountEnv(PandaTaskEnv):
     def build_scene(self, options: dict[str, Any]) -> None:
         spacing = {"source_xy": 0.0, "pot_xy": 0.17, "pad_xy": 0.15, "flower_xy": 0.12}
         given = {k: options.pop(k) for k in list(options) if k in spacing}
-        xy = sample_layout(self.np_random, spacing, given, XY_LOW, XY_HIGH)
+        xy = self.sample_layout(spacing, given, XY_LOW, XY_HIGH)
         self.source_xy, self.pot_xy = xy["source_xy"], xy["pot_xy"]
         self.pad_xy, self.flower_xy = xy["pad_xy"], xy["flower_xy"]
         self.box(

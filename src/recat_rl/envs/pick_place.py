@@ -22,7 +22,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from recat_rl.envs._layout import sample_layout
 from recat_rl.envs.base import PandaTaskEnv
 
 CUBE_HALF = 0.02
@@ -51,7 +50,7 @@ class PickPlaceEnv(PandaTaskEnv):
     def build_scene(self, options: dict[str, Any]) -> None:
         spacing = {"cube_xy": 0.0, "target_xy": 0.15}
         given = {k: options.pop(k) for k in list(options) if k in spacing}
-        xy = sample_layout(self.np_random, spacing, given)
+        xy = self.sample_layout(spacing, given)
         self.cube_xy, self.target_xy = xy["cube_xy"], xy["target_xy"]
         self.box(
             (TARGET_HALF, TARGET_HALF, TARGET_TOP / 2),

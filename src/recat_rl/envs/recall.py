@@ -31,7 +31,6 @@ from typing import Any, ClassVar
 import numpy as np
 
 from recat_rl.envs._assets import add_cylinder
-from recat_rl.envs._layout import sample_layout
 from recat_rl.envs.base import PandaTaskEnv
 
 SPONGE_HALF = (0.03, 0.02, 0.015)
@@ -42,6 +41,7 @@ class RecallEnv(PandaTaskEnv):
     """Sponge to the plate and back to its unmarked start (see the module docstring)."""
 
     task: ClassVar[str] = "recall"
+    cue_positions: ClassVar[tuple[str, ...]] = ("start_xy",)
     stage_fields: ClassVar[dict[str, type]] = {
         "on_plate": bool,
         "returned": bool,
@@ -72,7 +72,7 @@ class RecallEnv(PandaTaskEnv):
     def build_scene(self, options: dict[str, Any]) -> None:
         spacing = {"start_xy": 0.0, "plate_xy": 0.2}
         given = {k: options.pop(k) for k in list(options) if k in spacing}
-        xy = sample_layout(self.np_random, spacing, given)
+        xy = self.sample_layout(spacing, given)
         self.start_xy, self.plate_xy = xy["start_xy"], xy["plate_xy"]
         add_cylinder(
             self.client,

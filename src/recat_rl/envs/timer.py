@@ -33,7 +33,6 @@ from typing import Any, ClassVar
 import numpy as np
 
 from recat_rl.envs._assets import add_cylinder
-from recat_rl.envs._layout import sample_layout
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.instructions import number_word, parse_number
 
@@ -81,7 +80,7 @@ class TimerEnv(PandaTaskEnv):
     def build_scene(self, options: dict[str, Any]) -> None:
         spacing = {"stove_xy": 0.0, "pot_xy": 0.16, "pepper_xy": 0.12}
         given = {k: options.pop(k) for k in list(options) if k in spacing}
-        xy = sample_layout(self.np_random, spacing, given)
+        xy = self.sample_layout(spacing, given)
         self.stove_xy, self.pot_xy, self.pepper_xy = xy["stove_xy"], xy["pot_xy"], xy["pepper_xy"]
         self.box(
             (STOVE_HALF, STOVE_HALF, STOVE_TOP / 2),

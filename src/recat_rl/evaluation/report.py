@@ -67,6 +67,7 @@ SCHEMA_VERSION = 1
 __all__ = [
     "SCHEMA_VERSION",
     "aggregate",
+    "combine_tasks",
     "markdown_table",
     "plot_stages",
     "summary_table",
@@ -119,6 +120,20 @@ def _task_block(task: str, episodes: list[EpisodeResult], confidence: float) -> 
     }
 
 
+def _average(tasks: Mapping[str, Mapping[str, Any]], confidence: float) -> dict[str, Any]:
+    """The ``average`` block: mean task success and the pooled rate with its interval."""
+    n = sum(t["episodes"] for t in tasks.values())
+    k = sum(t["successes"] for t in tasks.values())
+    return {
+        "success_rate": float(np.mean([t["success_rate"] for t in tasks.values()])),
+        "tasks": len(tasks),
+        "episodes": n,
+        "successes": k,
+        "pooled_success_rate": k / n,
+        "pooled_success_ci": list(wilson_interval(k, n, confidence)),
+    }
+
+
 def aggregate(
     results: Sequence[EpisodeResult], *, policy: Any = None, confidence: float = 0.95
 ) -> dict[str, Any]:
@@ -129,24 +144,70 @@ def aggregate(
     for r in results:
         by_task.setdefault(r.task, []).append(r)
     tasks = {t: _task_block(t, eps, confidence) for t, eps in by_task.items()}
-    n, k = len(results), sum(r.success for r in results)
     mean_sparc, sparc_count = _sparc(results)
     peak = max(results, key=lambda r: r.peak_memory_mb)
     return {
         "confidence": confidence,
         "tasks": tasks,
-        "average": {
-            "success_rate": float(np.mean([t["success_rate"] for t in tasks.values()])),
-            "tasks": len(tasks),
-            "episodes": n,
-            "successes": k,
-            "pooled_success_rate": k / n,
-            "pooled_success_ci": list(wilson_interval(k, n, confidence)),
-        },
+        "average": _average(tasks, confidence),
         "latency": _latency(results),
         "peak_memory": {"megabytes": peak.peak_memory_mb, "kind": peak.memory_kind},
         "parameters": _parameters(policy),
         "sparc": {"mean": mean_sparc, "episodes": sparc_count},
+    }
+
+
+def combine_tasks(blocks: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One aggregated block from blocks of disjoint tasks (one policy per task, same method).
+
+    ``tasks`` are merged; ``average`` is recomputed exactly from the task counts; ``peak_memory``
+    is the largest; ``parameters`` the first block's (one policy per task: the same
+    architecture); ``latency`` is the call-weighted combination of the blocks' stats (the
+    median as the median of the blocks' medians, so it is approximate across tasks) and
+    ``sparc`` the episode-weighted mean.
+
+    Examples:
+        >>> blk = lambda t, k: {"confidence": 0.95, "tasks": {t: {"episodes": 2, "successes": k,
+        ...     "success_rate": k / 2}}, "latency": None, "peak_memory": {"megabytes": 1.0,
+        ...     "kind": "rss"}, "parameters": None, "sparc": {"mean": None, "episodes": 0}}
+        >>> c = combine_tasks([blk("count", 2), blk("timer", 0)])
+        >>> c["average"]["success_rate"], c["average"]["pooled_success_rate"]
+        (0.5, 0.5)
+    """
+    if not blocks:
+        raise ValueError("blocks: expected one or more aggregated blocks")
+    tasks: dict[str, Any] = {}
+    for block in blocks:
+        overlap = sorted(set(tasks) & set(block["tasks"]))
+        if overlap:
+            raise ValueError(f"blocks: task {overlap} appears in more than one block")
+        tasks.update(block["tasks"])
+    confidence = blocks[0]["confidence"]
+    latencies = [b["latency"] for b in blocks if b.get("latency")]
+    latency = None
+    if latencies:
+        calls = sum(lat["calls"] for lat in latencies)
+        median = float(np.median([lat["median_ms"] for lat in latencies]))
+        latency = {
+            "median_ms": median,
+            "p95_ms": max(lat["p95_ms"] for lat in latencies),
+            "mean_ms": sum(lat["mean_ms"] * lat["calls"] for lat in latencies) / calls,
+            "rate_hz": 1e3 / median if median > 0 else math.inf,
+            "calls": calls,
+        }
+    sparcs = [b["sparc"] for b in blocks if b["sparc"]["mean"] is not None]
+    sparc_n = sum(s["episodes"] for s in sparcs)
+    return {
+        "confidence": confidence,
+        "tasks": tasks,
+        "average": _average(tasks, confidence),
+        "latency": latency,
+        "peak_memory": max((b["peak_memory"] for b in blocks), key=lambda m: m["megabytes"]),
+        "parameters": blocks[0]["parameters"],
+        "sparc": {
+            "mean": sum(s["mean"] * s["episodes"] for s in sparcs) / sparc_n if sparc_n else None,
+            "episodes": sparc_n,
+        },
     }
 
 
