@@ -5,7 +5,8 @@ Importing this package registers the gymnasium ids ``recat_rl/Count-v0``,
 ``recat_rl/Timer-v0``, ``recat_rl/Recall-v0`` and ``recat_rl/PickPlace-v0`` (when gymnasium
 is installed). PyBullet is imported only when a task is used (``make_env``, ``make_expert``,
 the task modules), so modules of this package that do not need it (e.g. ``cue_recall``) import
-without the ``sim`` extra.
+without the ``sim`` extra. ``make_env``, ``base_task`` and ``make_expert`` also serve ManiSkill3
+tasks, named ``maniskill:<env id>`` (:mod:`recat_rl.envs.maniskill`, the ``maniskill`` extra).
 
 Examples:
     >>> import gymnasium as gym
@@ -24,10 +25,7 @@ _LAZY = {
     "TASKS": "recat_rl.envs.registry",
     "gym_id": "recat_rl.envs.registry",
     "register": "recat_rl.envs.registry",
-    "make_env": "recat_rl.envs.torchrl_env",
     "TaskEnvFactory": "recat_rl.envs.torchrl_env",
-    "base_task": "recat_rl.envs.torchrl_env",
-    "make_expert": "recat_rl.envs.experts",
 }
 
 if importlib.util.find_spec("gymnasium") is not None:
@@ -36,10 +34,48 @@ if importlib.util.find_spec("gymnasium") is not None:
     register()
 
 
+def make_env(task: str, num_envs: int = 1, **options: Any):
+    """A TorchRL env of ``task``: :func:`recat_rl.envs.torchrl_env.make_env` for the Panda
+    tasks, :func:`recat_rl.envs.maniskill.env.make_env` for ``maniskill:<env id>``."""
+    from recat_rl.envs.registry import is_maniskill, maniskill_id
+
+    if is_maniskill(task):
+        from recat_rl.envs.maniskill.env import make_env as make_maniskill
+
+        return make_maniskill(maniskill_id(task), num_envs, **options)
+    from recat_rl.envs.torchrl_env import make_env as make_panda
+
+    return make_panda(task, num_envs, **options)
+
+
+def base_task(env: Any) -> Any:
+    """The task inside a single env from :func:`make_env`: the Panda task's gymnasium env, or
+    the :class:`~recat_rl.envs.maniskill.env.ManiSkillEnv` (both have ``max_steps``)."""
+    inner = env
+    while hasattr(inner, "base_env"):
+        inner = inner.base_env
+    if type(inner).__name__ == "ManiSkillEnv":
+        return inner
+    from recat_rl.envs.torchrl_env import base_task as panda_task
+
+    return panda_task(env)
+
+
+def make_expert(env: Any, seed: int | None = None) -> Any:
+    """The scripted expert of a task from :func:`base_task` (Panda or ManiSkill), after reset."""
+    if type(env).__name__ == "ManiSkillEnv":
+        from recat_rl.envs.maniskill.experts import make_expert as maniskill_expert
+
+        return maniskill_expert(env, seed=seed)
+    from recat_rl.envs.experts import make_expert as panda_expert
+
+    return panda_expert(env, seed=seed)
+
+
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'recat_rl.envs' has no attribute {name!r}")
 
 
-__all__ = sorted(_LAZY)
+__all__ = sorted([*_LAZY, "base_task", "make_env", "make_expert"])

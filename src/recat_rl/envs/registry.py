@@ -1,15 +1,19 @@
 """Task names, gymnasium ids and registration.
 
 Short names (for :func:`recat_rl.envs.make_env`) map to gymnasium ids registered under the
-``recat_rl/`` namespace when :mod:`recat_rl.envs` is imported.
+``recat_rl/`` namespace when :mod:`recat_rl.envs` is imported. ManiSkill3 tasks are named
+``maniskill:<env id>`` (``maniskill:PickCube-v1``, ``maniskill:RecatCount-v1``); such a name
+is its own short name and is checked against ManiSkill's registry when the env is built.
 
 Examples:
     >>> TASKS["count"]
     'recat_rl/Count-v0'
+    >>> task_name("maniskill:PickCube-v1"), maniskill_id("maniskill:PickCube-v1")
+    ('maniskill:PickCube-v1', 'PickCube-v1')
     >>> gym_id("sorting")
     Traceback (most recent call last):
     ...
-    ValueError: task: unknown task 'sorting'; known tasks: ['count', 'pick_place', 'recall', 'timer']
+    ValueError: task: unknown task 'sorting'; known tasks: ['count', 'pick_place', 'recall', 'timer'] or 'maniskill:<env id>'
 """
 
 from __future__ import annotations
@@ -30,17 +34,41 @@ ENTRY_POINTS: dict[str, str] = {
 }
 
 
+MANISKILL_PREFIX = "maniskill:"
+
+
+def is_maniskill(task: str) -> bool:
+    """Whether ``task`` names a ManiSkill3 task (``maniskill:<env id>``)."""
+    return isinstance(task, str) and task.startswith(MANISKILL_PREFIX)
+
+
+def maniskill_id(task: str) -> str:
+    """The ManiSkill env id of a ``maniskill:<env id>`` task name."""
+    env_id = task[len(MANISKILL_PREFIX) :] if is_maniskill(task) else ""
+    if not env_id:
+        raise ValueError(
+            f"task: expected 'maniskill:<env id>', e.g. 'maniskill:PickCube-v1', got {task!r}"
+        )
+    return env_id
+
+
 def gym_id(task: str) -> str:
     """The gymnasium id of a short task name (or of an id, returned unchanged)."""
+    if is_maniskill(task):
+        return maniskill_id(task)
     if task in TASKS:
         return TASKS[task]
     if task in TASKS.values():
         return task
-    raise ValueError(f"task: unknown task {task!r}; known tasks: {sorted(TASKS)}")
+    raise ValueError(
+        f"task: unknown task {task!r}; known tasks: {sorted(TASKS)} or 'maniskill:<env id>'"
+    )
 
 
 def task_name(task: str) -> str:
     """The short name of a task given by short name or gymnasium id."""
+    if is_maniskill(task):
+        return f"{MANISKILL_PREFIX}{maniskill_id(task)}"
     ident = gym_id(task)
     return next(name for name, i in TASKS.items() if i == ident)
 

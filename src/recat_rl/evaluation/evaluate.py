@@ -79,7 +79,7 @@ def evaluate(
         for r in runs:
             if r.frames is not None:
                 path = out / "videos" / f"{r.task}_episode{r.episode:03d}.mp4"
-                write_video(r.frames, path, fps=control_hz(env_options or {}))
+                write_video(r.frames, path, fps=control_hz(env_options or {}, task))
                 r.video = str(path.relative_to(out))
                 r.frames = None
         results += runs

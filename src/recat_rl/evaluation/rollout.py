@@ -68,7 +68,7 @@ from torchrl.modules.utils import get_primers_from_module
 from recat_rl import keys
 from recat_rl.envs import make_env
 from recat_rl.envs.base import PandaTaskEnv
-from recat_rl.envs.registry import gym_id, task_name
+from recat_rl.envs.registry import gym_id, is_maniskill, maniskill_id, task_name
 from recat_rl.evaluation.metrics import joint_sparc
 
 SIDE = keys.image("side")
@@ -122,12 +122,21 @@ class _Running:
 
 def stage_fields(task: str) -> dict[str, type]:
     """The stage fields (name -> type) that ``task`` reports in ``info``."""
+    if is_maniskill(task):
+        from recat_rl.envs.maniskill.env import task_class
+
+        return dict(getattr(task_class(maniskill_id(task)), "stage_fields", {}))
     module, _, name = gym.spec(gym_id(task)).entry_point.partition(":")
     return dict(getattr(importlib.import_module(module), name).stage_fields)
 
 
-def control_hz(options: dict[str, Any]) -> float:
-    """The control rate (Hz) of envs built with ``options`` (the tasks' default if not set)."""
+def control_hz(options: dict[str, Any], task: str | None = None) -> float:
+    """The control rate (Hz) of envs of ``task`` built with ``options`` (the tasks' default if
+    not set)."""
+    if task is not None and is_maniskill(task):
+        from recat_rl.envs.maniskill.env import control_hz as maniskill_hz
+
+        return maniskill_hz(options)
     default = inspect.signature(PandaTaskEnv.__init__).parameters["control_hz"].default
     return float(options.get("control_hz", default))
 
@@ -233,7 +242,7 @@ def run_episodes(
         raise ValueError(f"policy: expected a TorchRL policy (callable), got {type(policy)}")
     name = task_name(task)
     options = _env_options(env_options, max_steps, record_video)
-    fields, hz = stage_fields(name), control_hz(options)
+    fields, hz = stage_fields(name), control_hz(options, name)
     device = _device(policy)
     width = min(num_envs, episodes)
     env = make_env(name, num_envs=width, serial=serial, **options)

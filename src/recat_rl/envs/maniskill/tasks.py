@@ -65,7 +65,7 @@ LEAVE_RADIUS = 0.03
 CUBE_HALF = 0.02
 PLATE_RADIUS = 0.06
 RETURN_RADIUS = 0.03
-XY_LOW, XY_HIGH = (-0.15, -0.25), (0.15, 0.25)
+XY_LOW, XY_HIGH = (-0.12, -0.2), (0.12, 0.2)
 MIN_GAP = 0.13  # minimum distance between zone centres
 
 
