@@ -14,6 +14,7 @@ from recat_rl import keys
 from recat_rl.envs import make_env
 from recat_rl.evaluation.rollout import run_episodes
 from recat_rl.modules.diffusion_policy import DiffusionDecoder, DiffusionPolicy
+from recat_rl.modules.policy import chunk_targets
 from recat_rl.nn.film import FiLM
 from recat_rl.nn.unet1d import ConditionalUnet1D
 from recat_rl.training.checkpoint import load_checkpoint
@@ -270,6 +271,36 @@ def test_trainer_fits_dph_and_its_checkpoint_rebuilds_the_policy(tmp_path):
         p.decoder.sample(z, generator=torch.Generator().manual_seed(0)) for p in (policy, fresh)
     ]
     torch.testing.assert_close(sample[0], sample[1])
+
+
+def test_dph_loss_encodes_only_what_the_windows_read_and_equals_encoding_every_frame():
+    policy = tiny_policy(history={"window": 3, "stride": 2}, decoder_steps=3)
+    batch = episodes(B=2, T=12, seed=4)
+    loss = policy.loss(batch, generator=torch.Generator().manual_seed(7))
+    # reference: every frame encoded, the same draws (step scores, noise, diffusion steps)
+    g = torch.Generator().manual_seed(7)
+    steps = torch.rand(2, 12, generator=g).topk(3, dim=1).indices
+    td = batch.select(*policy.encoder.in_keys, keys.IS_INIT)
+    with set_recurrent_mode(True):
+        policy.history(policy.encoder(td))
+    rows = torch.arange(2).unsqueeze(-1)
+    chunks, pad = chunk_targets(batch[keys.ACTION], batch[keys.IS_INIT].squeeze(-1), 16)
+    expected = policy.decoder.loss(
+        policy.normalizer.normalize(chunks[rows, steps].flatten(0, 1)),
+        td[keys.HISTORY_FEATURES][rows, steps].flatten(0, 1),
+        pad_mask=pad[rows, steps].flatten(0, 1),
+        generator=g,
+    )
+    torch.testing.assert_close(loss, expected)
+    frames = []
+    original = policy.encoder.forward
+    policy.encoder.forward = lambda td: frames.append(td.batch_size.numel()) or original(td)
+    policy.loss(batch, generator=torch.Generator().manual_seed(7))
+    assert frames == [
+        len(
+            {(b, max(t - lag, 0)) for b in range(2) for t in steps[b].tolist() for lag in (0, 2, 4)}
+        )
+    ]
 
 
 def test_overfits_one_fixed_batch():

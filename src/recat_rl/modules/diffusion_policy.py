@@ -35,9 +35,10 @@ normalizer defaults to ``"min_max"`` (DP's choice) and ``"mean_std"`` is refused
 Training (:meth:`DiffusionPolicy.loss`) takes the same ``[B, T]`` episode batches as ReCAT: the
 chunks ``a_t .. a_{t+K-1}`` at ``decoder_steps`` random steps per row with the padding masks of
 :func:`~recat_rl.modules.policy.chunk_targets`. DP encodes only the frames of those steps (a
-chunk depends on its own frame only); DP-H encodes every frame and runs the history over each
-row in recurrent mode (one gather), so the gradient reaches the encoder through every frame of
-each window.
+chunk depends on its own frame only). DP-H encodes the frames that the windows of those steps
+read (at most ``decoder_steps * W`` per row), puts zeros for the others (no window reads them)
+and runs the history over each row in recurrent mode (one gather), so the gradient reaches the
+encoder through every frame of each window, and the loss is what encoding every frame gives.
 
 Deviations from Chi et al.: one observation frame (``n_obs_steps = 1``; the short history is the
 DP-H extension), no random-crop augmentation.
@@ -515,6 +516,11 @@ class DiffusionPolicy(TensorDictSequential):
             self.normalizer.mode = previous
             raise
 
+    def _encode(self, batch: TensorDictBase, flat: torch.Tensor) -> torch.Tensor:
+        """Features ``[n, D]`` of the frames ``flat`` (indices into the flattened ``[B * T]``)."""
+        frames = batch.select(*self.encoder.in_keys).reshape(-1)[flat]
+        return self.encoder(frames).get(self.encoder.out_keys[0])
+
     def loss(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
         """DDPM loss on a ``[B, T]`` batch of episodes (see the module docstring).
 
@@ -544,15 +550,22 @@ class DiffusionPolicy(TensorDictSequential):
             steps = scores.topk(self.decoder_steps, dim=1).indices
         rows = torch.arange(B, device=actions.device).unsqueeze(-1)
         if self.history is None:  # encode the frames of the sampled steps only
-            frames = batch.select(*self.encoder.in_keys).reshape(-1)[(rows * T + steps).flatten()]
-            z = self.encoder(frames).get(self.encoder.out_keys[0])
-        else:  # every frame, then each row's windows in one recurrent pass
-            td = batch.select(
-                *self.encoder.in_keys, keys.IS_INIT, *self.history.state_keys(), strict=False
+            z = self._encode(batch, (rows * T + steps).flatten())
+        else:  # the frames the windows read, then each row's windows in one recurrent pass
+            h = self.history
+            lags = torch.arange(h.window, device=steps.device) * h.stride
+            read = torch.zeros(B, T, dtype=torch.bool, device=steps.device)
+            read[rows.unsqueeze(-1), (steps.unsqueeze(-1) - lags).clamp_min(0)] = True
+            flat = read.flatten().nonzero().squeeze(-1)
+            feats = self._encode(batch, flat)
+            td = batch.select(keys.IS_INIT, *h.state_keys(), strict=False)
+            td.set(
+                h.in_key,
+                feats.new_zeros(B * T, feats.shape[-1]).index_copy(0, flat, feats).view(B, T, -1),
             )
             with set_recurrent_mode(True):
-                self.history(self.encoder(td))
-            z = td.get(self.history.out_key)[rows, steps].flatten(0, 1)
+                h(td)
+            z = td.get(h.out_key)[rows, steps].flatten(0, 1)
         target = self.normalizer.normalize(chunks[rows, steps].flatten(0, 1))
         return self.decoder.loss(
             target, z, pad_mask=pad[rows, steps].flatten(0, 1), generator=generator
