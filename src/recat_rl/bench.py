@@ -1,7 +1,8 @@
 """``recat-rl bench <name>``: run a benchmark.
 
-``demo`` (the end-to-end demo, see :mod:`recat_rl.demo`) and ``rules`` (the update-rule
-self-check) are built in; any other name runs ``benchmarks/<name>.py`` of a source checkout
+``demo`` (the end-to-end demo, see :mod:`recat_rl.demo`), ``table`` (the paper-style results
+table of every method on the memory tasks, ``--quick`` for 2 CPU cores, see
+:mod:`recat_rl.study`) and ``rules`` (the update-rule self-check) are built in; any other name runs ``benchmarks/<name>.py`` of a source checkout
 (for example ``recat-rl bench memory_rules --quick``), which writes
 ``benchmarks/results/<name>.json``.
 """
@@ -12,7 +13,11 @@ import runpy
 import sys
 from pathlib import Path
 
-BUILT_IN = {"demo": "recat_rl.demo:bench", "rules": "recat_rl.nn.selfcheck:main"}
+BUILT_IN = {
+    "demo": "recat_rl.demo:bench",
+    "table": "recat_rl.study:bench",
+    "rules": "recat_rl.nn.selfcheck:main",
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,9 +15,9 @@ real token of each row gets ``reset=True`` in every mixer layer, which by the mi
 everything from there on exactly what a fresh state gives; attention masks padded keys. So the
 real positions, and ``z``, do not depend on how much padding a row has.
 
-Patterns (the paper's encoder ablation): ``"hybrid"`` = mamba2 x3, bidirectional, mamba2 x2 (the
-paper's 6 layers); ``"transformer"`` = bidirectional x6; ``"ssm"`` = mamba2 x6. A tuple of rule
-names gives any other stack.
+Patterns (the paper's encoder ablation) at ``layers`` depth (6 in the paper): ``"hybrid"`` =
+mamba2 x3, bidirectional, mamba2 x2; ``"transformer"`` = bidirectional x6; ``"ssm"`` = mamba2
+x6 (:func:`resolve_pattern`). A tuple of rule names gives any other stack.
 
 Examples:
     >>> import torch
@@ -46,22 +46,33 @@ from recat_rl.nn.attention import BidirectionalAttention
 from recat_rl.ops._checks import check_shape
 
 BIDIRECTIONAL = "bidirectional"
-PATTERNS: dict[str, tuple[str, ...]] = {
-    "hybrid": ("mamba2", "mamba2", "mamba2", BIDIRECTIONAL, "mamba2", "mamba2"),
-    "transformer": (BIDIRECTIONAL,) * 6,
-    "ssm": ("mamba2",) * 6,
-}
+PATTERNS = ("hybrid", "transformer", "ssm")
 
 
-def resolve_pattern(pattern: str | Sequence[str]) -> tuple[str, ...]:
-    """A preset name (``hybrid``, ``transformer``, ``ssm``) or a sequence of rule names."""
+def resolve_pattern(pattern: str | Sequence[str], layers: int = 6) -> tuple[str, ...]:
+    """A named pattern at depth ``layers``, or a sequence of rule names (``layers`` unused).
+
+    ``"hybrid"``: Mamba-2 layers with one bidirectional layer at index ``layers // 2`` (the
+    paper's 6: mamba2 x3, bidirectional, mamba2 x2); ``"transformer"``: bidirectional only;
+    ``"ssm"``: Mamba-2 only.
+
+    Examples:
+        >>> resolve_pattern("hybrid", layers=2)
+        ('mamba2', 'bidirectional')
+    """
     if isinstance(pattern, str):
         if pattern not in PATTERNS:
             raise ValueError(
-                f"pattern: expected one of {sorted(PATTERNS)} or a sequence of rule names, "
+                f"pattern: expected one of {list(PATTERNS)} or a sequence of rule names, "
                 f"got {pattern!r}"
             )
-        return PATTERNS[pattern]
+        if not isinstance(layers, int) or layers < 1:
+            raise ValueError(f"layers: expected a positive int, got {layers!r}")
+        if pattern == "transformer":
+            return (BIDIRECTIONAL,) * layers
+        if pattern == "ssm":
+            return ("mamba2",) * layers
+        return tuple(BIDIRECTIONAL if i == layers // 2 else "mamba2" for i in range(layers))
     rules = tuple(pattern)
     if not rules or not all(isinstance(r, str) for r in rules):
         raise ValueError(f"pattern: expected a non-empty sequence of rule names, got {pattern!r}")
@@ -102,7 +113,8 @@ class BidirectionalLayer(nn.Module):
 class FrameEncoder(nn.Module):
     """Tokens of one frame ``[N, S, D]`` (+ left padding ``[N, S]``) -> readout ``[N, D]``.
 
-    ``mixer_options`` maps a rule name to the options of its ``build_mixer`` call.
+    ``pattern`` and ``layers``: see :func:`resolve_pattern`; ``mixer_options`` maps a rule name
+    to the options of its ``build_mixer`` call.
     """
 
     def __init__(
@@ -110,13 +122,14 @@ class FrameEncoder(nn.Module):
         d_model: int,
         pattern: str | Sequence[str] = "hybrid",
         *,
+        layers: int = 6,
         num_heads: int = 8,
         mlp_ratio: int = 4,
         mixer_options: Mapping[str, Mapping] | None = None,
     ) -> None:
         super().__init__()
         self.d_model = d_model
-        self.pattern = resolve_pattern(pattern)
+        self.pattern = resolve_pattern(pattern, layers)
         options = dict(mixer_options or {})
         self.layers = nn.ModuleList(
             BidirectionalLayer(d_model, num_heads, mlp_ratio)

@@ -1,0 +1,244 @@
+"""Comparative studies: the same demonstrations, seeds and recipe for every method and task.
+
+:func:`run_study` is the protocol behind ``recat-rl demo`` and ``recat-rl bench table``:
+
+1. for every task, collect ``demos`` expert demonstrations once (``<out>/<task>/demos``);
+2. for every method (a name of :data:`recat_rl.training.methods.METHODS`: ReCAT, its
+   baselines and ablations as :class:`~recat_rl.training.imitation.PolicyConfig` overrides),
+   train one policy per task with the same recipe and seed (``<out>/<task>/<method>``; the
+   paper trains one policy per task and configuration);
+3. evaluate it on ``episodes`` held-out starts (seeds from :data:`EVAL_SEED` on; the
+   demonstrations use seeds from ``seed``) in the same scene distribution as the demos;
+4. write ``<out>/table.md`` (the paper's stage-wise table, the summary table with Wilson
+   intervals, parameters, peak memory, latency and SPARC) and ``<out>/table.json``.
+
+Everything resumes: collection continues, a finished training run is reused, an unfinished one
+resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back.
+
+``layout_seed`` (default 0) fixes each task's scene but for its memory cue (see
+:class:`~recat_rl.envs.base.PandaTaskEnv`), so that a small CPU budget is spent on what the
+comparison is about: what the policy must remember, not visual generalisation over layouts.
+``layout_seed=None`` randomises the whole scene, the paper's protocol.
+
+Examples:
+    >>> cfg = StudyConfig(tasks=("count",), methods=("recat", "no_memory"))
+    >>> cfg.runs()
+    [('count', 'recat'), ('count', 'no_memory')]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from recat_rl.data.collect import CollectConfig, collect
+from recat_rl.evaluation.evaluate import evaluate
+from recat_rl.evaluation.report import combine_tasks, markdown_table, summary_table
+from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, write_json_atomic
+from recat_rl.training.config import TrainConfig
+from recat_rl.training.imitation import ImitationConfig, PolicyConfig, load_policy, train
+from recat_rl.training.methods import method_config
+
+EVAL_SEED = 10_000
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Train and evaluate ``methods`` on ``tasks`` with shared demonstrations and seeds."""
+
+    out: str = "runs/table"
+    """run folder"""
+    tasks: tuple[str, ...] = ("count", "timer", "recall")
+    """tasks (count, timer, recall, pick_place)"""
+    methods: tuple[str, ...] = ("recat", "no_memory")
+    """methods (recat_rl.training.methods.METHODS)"""
+    demos: int = 40
+    """expert demonstrations per task"""
+    layout_seed: int | None = 0
+    """fixed scene but for the memory cue (None: fully random scenes, the paper's protocol)"""
+    preset: str = "tiny"
+    """policy size: tiny (CPU), small or paper"""
+    image_size: int = 32
+    """camera resolution"""
+    steps: int = 400
+    """training steps per policy"""
+    batch_size: int = 2
+    """episodes per training batch"""
+    lr: float = 1e-3
+    episodes: int = 10
+    """evaluation rollouts per task and method"""
+    num_envs: int = 2
+    """parallel evaluation envs"""
+    max_steps: int | None = None
+    """step limit of evaluation episodes (default: the task's)"""
+    videos: int = 1
+    """rollout videos per task and method"""
+    seed: int = 0
+
+    def runs(self) -> list[tuple[str, str]]:
+        """``(task, method)`` pairs in the order they run."""
+        return [(task, method) for task in self.tasks for method in self.methods]
+
+    def policy_config(self, method: str) -> PolicyConfig:
+        return method_config(method, PolicyConfig(preset=self.preset, image_size=self.image_size))
+
+    def env_options(self) -> dict[str, Any]:
+        options: dict[str, Any] = {"image_size": self.image_size}
+        if self.layout_seed is not None:
+            options["layout_seed"] = self.layout_seed
+        return options
+
+
+def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
+    ckpt = latest_checkpoint(run)
+    if ckpt is not None and load_checkpoint(ckpt).trainer_state["step"] >= cfg.steps:
+        return  # finished earlier
+    train(
+        ImitationConfig(
+            data=str(data),
+            policy=cfg.policy_config(method),
+            train=TrainConfig(
+                steps=cfg.steps,
+                batch_size=cfg.batch_size,
+                lr=cfg.lr,
+                warmup_steps=max(1, cfg.steps // 20),
+                log_every=max(1, cfg.steps // 20),
+                checkpoint_every=max(1, cfg.steps // 4),
+                out_dir=str(run),
+                seed=cfg.seed,
+            ),
+            resume=ckpt is not None,
+        )
+    )
+
+
+def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, Any]:
+    info = run / "eval" / "eval_info.json"
+    if info.exists():
+        aggregated = json.loads(info.read_text())["aggregated"]
+        if aggregated["tasks"].get(task, {}).get("episodes") == cfg.episodes:
+            return aggregated  # evaluated earlier with the same protocol
+    return evaluate(
+        load_policy(run),
+        task,
+        episodes=cfg.episodes,
+        num_envs=cfg.num_envs,
+        seed=EVAL_SEED,
+        out_dir=run / "eval",
+        videos=cfg.videos,
+        name=method,
+        env_options=cfg.env_options(),
+        max_steps=cfg.max_steps,
+    )
+
+
+def run_study(cfg: StudyConfig) -> dict[str, Any]:
+    """Run the study (module docstring); returns what ``table.json`` holds."""
+    for method in cfg.methods:
+        cfg.policy_config(method)  # fail on an unknown method before any work
+    out = Path(cfg.out)
+    times: dict[str, float] = {}
+    per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.methods}
+    for task in cfg.tasks:
+        data = out / task / "demos"
+        t0 = time.perf_counter()
+        collect(
+            CollectConfig(
+                task=task,
+                episodes=cfg.demos,
+                out=str(data),
+                seed=cfg.seed,
+                image_size=cfg.image_size,
+                layout_seed=cfg.layout_seed,
+            )
+        )
+        times[f"{task}/collect_s"] = time.perf_counter() - t0
+        for method in cfg.methods:
+            run = out / task / method
+            t0 = time.perf_counter()
+            _train(cfg, data, run, method)
+            times[f"{task}/{method}/train_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            per_method[method].append(_evaluate(cfg, task, run, method))
+            times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
+    times["total_s"] = sum(times.values())
+    aggregated = {m: combine_tasks(blocks) for m, blocks in per_method.items()}
+    table = markdown_table(aggregated) + "\n\n" + summary_table(aggregated) + "\n"
+    (out / "table.md").write_text(table)
+    result = {
+        "config": dataclasses.asdict(cfg),
+        "success": {
+            m: {t: b["success_rate"] for t, b in a["tasks"].items()} for m, a in aggregated.items()
+        },
+        "wall_time": times,
+        "aggregated": aggregated,
+    }
+    write_json_atomic(out / "table.json", result)
+    print(table)
+    return result
+
+
+BASELINES = (
+    "recat",
+    "no_memory",
+    "short_history",
+    "lstm",
+    "gru",
+    "attention_only",
+    "recurrent_only",
+    "gated_retrieval",
+    "diffusion_policy",
+    "diffusion_policy_h",
+)
+PROFILES: dict[str, StudyConfig] = {
+    # 2 CPU cores, under 30 minutes: the main comparison on the three memory tasks.
+    "quick": StudyConfig(
+        out="runs/table_quick",
+        methods=("recat", "no_memory", "short_history"),
+        demos=20,
+        steps=150,
+        episodes=6,
+        videos=0,
+    ),
+    # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
+    "full": StudyConfig(
+        out="runs/table_full",
+        methods=BASELINES,
+        demos=50,
+        layout_seed=None,
+        preset="small",
+        image_size=64,
+        steps=20_000,
+        batch_size=8,
+        lr=3e-4,
+        episodes=20,
+        num_envs=8,
+        videos=2,
+    ),
+}
+
+
+def bench(argv: list[str] | None = None) -> int:
+    """``recat-rl bench table [--quick]``: the study of a profile (``full`` unless ``--quick``),
+    any field overridable, recorded to ``benchmarks/results/table.json`` and ``table.md``."""
+    import tyro  # the CLI parser is only needed here
+
+    argv = list(argv or [])
+    profile = "quick" if "--quick" in argv else "full"
+    argv = [a for a in argv if a != "--quick"]
+    cfg = tyro.cli(
+        StudyConfig,
+        default=PROFILES[profile],
+        args=argv,
+        prog="recat-rl bench table [--quick]",
+        description=bench.__doc__,
+    )
+    result = run_study(cfg)
+    path = Path("benchmarks/results")
+    path.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path / "table.json", {"profile": profile, **result})
+    (path / "table.md").write_text((Path(cfg.out) / "table.md").read_text())
+    return 0

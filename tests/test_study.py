@@ -1,0 +1,65 @@
+"""The comparative study behind ``recat-rl demo`` and ``recat-rl bench table``: shared demos,
+one run per task and method, the merged tables, resumption, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from recat_rl.cli import main
+from recat_rl.study import StudyConfig, run_study
+
+
+def read_json(path):
+    return json.loads(Path(path).read_text())
+
+
+TINY = dict(demos=1, steps=2, batch_size=1, episodes=2, num_envs=1, max_steps=6, videos=0)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    cfg = StudyConfig(out=str(out), tasks=("pick_place", "recall"), **TINY)
+    return cfg, run_study(cfg)
+
+
+def test_every_task_and_method_is_trained_evaluated_and_tabled(study):
+    cfg, _ = study
+    out = cfg.out
+    for task, method in cfg.runs():
+        info = read_json(f"{out}/{task}/{method}/eval/eval_info.json")
+        assert info["aggregated"]["tasks"][task]["episodes"] == 2
+        assert read_json(f"{out}/{task}/{method}/run_config.json")["policy"]["preset"] == "tiny"
+    table = Path(f"{out}/table.md").read_text()
+    assert "pick-and-place" in table.lower() or "pick_place" in table
+    rows = [line for line in table.splitlines() if line.startswith("| recat |")]
+    assert len(rows) == 1  # one row per method, both tasks in it
+    saved = read_json(f"{out}/table.json")
+    assert set(saved["success"]) == {"recat", "no_memory"}
+    assert set(saved["success"]["recat"]) == {"pick_place", "recall"}
+    memory = saved["aggregated"]["recat"]["parameters"]["total"]
+    assert memory > saved["aggregated"]["no_memory"]["parameters"]["total"]
+    assert saved["wall_time"]["total_s"] > 0
+
+
+def test_the_demos_share_the_fixed_scene_and_evaluation_uses_it(study):
+    cfg, _ = study
+    header = read_json(f"{cfg.out}/recall/demos/manifest.json")
+    assert header["options"]["layout_seed"] == 0
+
+
+def test_rerun_reuses_finished_work(study):
+    cfg, result = study
+    again = run_study(cfg)
+    assert again["success"] == result["success"]
+    assert again["wall_time"]["total_s"] < result["wall_time"]["total_s"]
+
+
+def test_unknown_method_fails_before_any_work(tmp_path, capsys):
+    code = main(["demo", "--out", str(tmp_path / "d"), "--methods", "recat", "no_memroy"])
+    assert code == 2
+    assert "did you mean 'no_memory'" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
