@@ -6,7 +6,7 @@ warm-up of ``--warmup`` steps; a row's rate counts every scene, steps x num_envs
 * CPU (``physx_cpu``, lavapipe rendering): one scene, ``obs_mode`` state and rgb
   (``--image-size``, default 64), for PickCube-v1 and RecatCount-v1;
 * CUDA (``physx_cuda``, one process): 1, 64 and 1024 scenes, state and rgb, when a GPU is
-  visible; otherwise those rows are recorded as ``"not measured: no GPU"``.
+  visible; otherwise those rows are recorded as ``"not measured: no GPU lent"``.
 
 Writes ``benchmarks/results/maniskill.json`` and prints a table.
 
@@ -75,7 +75,7 @@ def main() -> None:
                 if gpu:
                     row["steps_per_s"] = round(rate(env_id, obs_mode, n, "cuda", args), 1)
                 else:
-                    row["steps_per_s"] = "not measured: no GPU"
+                    row["steps_per_s"] = "not measured: no GPU lent"
                 rows.append(row)
     print(f"{'task':<16}{'sim':<12}{'obs':<7}{'envs':>6}  steps/s")
     for r in rows:
