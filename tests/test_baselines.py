@@ -34,6 +34,7 @@ from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.envs.torchrl_env import make_env
+from recat_rl.modules.action_queue import QUEUE_CHUNK, QUEUE_POSITION
 from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.retrieval import GatedRetrievalMemory
 from recat_rl.training.imitation import PolicyConfig
@@ -166,6 +167,41 @@ def test_short_history_sees_only_its_window():
         window, chunk = window_actions(policy, cued, t)
         assert torch.equal(window, base_window) is not inside, cue
         assert torch.equal(chunk, base_chunk) is not inside, cue
+
+
+def test_short_history_decoder_ignores_the_empty_window_slots():
+    policy = method_config("short_history", BASE).build().eval()
+    policy.set_normalization({"mean": torch.zeros(8), "std": torch.ones(8)})
+    with torch.no_grad():
+        for p in policy.decoder.parameters():
+            if not p.any():
+                p.normal_(0.0, 0.1)
+    queue, W, D = policy.queue, BASE.history_window, policy.encoder.config.width
+    assert queue.m_valid_key == keys.HISTORY_VALID
+
+    def first_action(window: torch.Tensor) -> torch.Tensor:
+        td = TensorDict(
+            {
+                keys.Z: torch.ones(1, D),
+                keys.HISTORY_FEATURES: window,
+                keys.HISTORY_VALID: torch.arange(W).view(1, W) >= W - 2,  # 2 real frames
+                keys.IS_INIT: torch.ones(1, 1, dtype=torch.bool),
+                QUEUE_CHUNK: torch.zeros(1, policy.decoder.horizon, 8),
+                QUEUE_POSITION: torch.zeros(1, dtype=torch.long),
+            },
+            [1],
+        )
+        queue.seed(0)
+        return queue(td)[keys.ACTION]
+
+    window = torch.randn(1, W, D)
+    base = first_action(window)
+    empty = window.clone()
+    empty[:, : W - 2] = torch.randn(1, W - 2, D)  # what the masked slots hold does not matter
+    assert torch.equal(first_action(empty), base)
+    real = window.clone()
+    real[:, -1] += 1.0
+    assert not torch.equal(first_action(real), base)
 
 
 def stored_state_rows(module, N: int, T: int, width: int) -> tuple[TensorDict, TensorDict]:

@@ -37,6 +37,8 @@ class EvalConfig:
     """rollout videos per task"""
     image_size: int = 64
     """camera resolution of the envs (must match the policy's)"""
+    layout_seed: int | None = None
+    """fixed scene but for the memory cue, as in ``recat-rl collect --layout-seed``"""
     max_steps: int | None = None
     """step limit per episode (default: the task's)"""
     ema: bool = True
@@ -57,9 +59,16 @@ def run(config: EvalConfig) -> dict:
         out_dir=out,
         videos=config.videos,
         name=config.name,
-        env_options={"image_size": config.image_size},
+        env_options=_env_options(config),
         max_steps=config.max_steps,
     )
+
+
+def _env_options(config: EvalConfig) -> dict:
+    options: dict = {"image_size": config.image_size}
+    if config.layout_seed is not None:
+        options["layout_seed"] = config.layout_seed
+    return options
 
 
 def _run_dir(path: Path) -> Path:

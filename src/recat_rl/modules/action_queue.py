@@ -56,6 +56,9 @@ class ChunkedActionQueue(TensorDictModuleBase):
         execute: k, the number of actions of each chunk executed before replanning (k <= K).
         num_steps: N, Euler steps of the flow at sampling.
         z_key / m_key: the decoder's conditioning (``m_key=None`` for a memoryless policy).
+        m_valid_key: where ``m`` is a token sequence with empty slots (the short-history
+            window), its validity ``[*B, n_m]`` (True = a real token); the decoder masks the
+            rest (``m_pad``). ``None``: every token of ``m`` is real.
     """
 
     def __init__(
@@ -67,6 +70,7 @@ class ChunkedActionQueue(TensorDictModuleBase):
         num_steps: int = 4,
         z_key=keys.Z,
         m_key=keys.M,
+        m_valid_key=None,
     ) -> None:
         super().__init__()
         if not 1 <= execute <= decoder.horizon:
@@ -82,12 +86,13 @@ class ChunkedActionQueue(TensorDictModuleBase):
             )
         self.decoder, self.normalizer = decoder, normalizer
         self.execute, self.num_steps = execute, num_steps
-        self.z_key, self.m_key = z_key, m_key
+        self.z_key, self.m_key, self.m_valid_key = z_key, m_key, m_valid_key
         self.generator = torch.Generator()
         self.decoder_calls = 0  # number of decoder.sample calls (each on the rows that replan)
         self.in_keys = [
             z_key,
             *([m_key] if m_key is not None else []),
+            *([m_valid_key] if m_valid_key is not None else []),
             keys.IS_INIT,
             QUEUE_CHUNK,
             QUEUE_POSITION,
@@ -143,7 +148,10 @@ class ChunkedActionQueue(TensorDictModuleBase):
             z = td.get(self.z_key)[rows]
             m = td.get(self.m_key)[rows] if self.m_key is not None else None
             g = self.generator if z.device.type == "cpu" else None
-            sampled = self.decoder.sample(z, m, num_steps=self.num_steps, generator=g)
+            mask = {}
+            if self.m_valid_key is not None:
+                mask["m_pad"] = ~td.get(self.m_valid_key)[rows]
+            sampled = self.decoder.sample(z, m, num_steps=self.num_steps, generator=g, **mask)
             chunk[rows] = self.normalizer.unnormalize(sampled).to(chunk.dtype)
             position[rows] = 0
             self.decoder_calls += 1

@@ -72,7 +72,7 @@ from torchrl.modules import set_recurrent_mode
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.history import ShortHistory
-from recat_rl.modules.policy import chunk_targets
+from recat_rl.modules.policy import chunk_targets, loss_steps
 from recat_rl.nn.flow_matching import flow_matching_loss
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.nn.resnet import ResNet18
@@ -542,12 +542,7 @@ class DiffusionPolicy(TensorDictSequential):
         is_init = batch.get(keys.IS_INIT).reshape(B, T)
         valid = batch.get(("collector", "mask"), batch.get("mask", None))
         chunks, pad = chunk_targets(actions, is_init, self.decoder.horizon, valid)
-        steps = torch.arange(T, device=actions.device).expand(B, T)
-        if self.decoder_steps is not None and self.decoder_steps < T:
-            scores = torch.rand(B, T, generator=generator, device="cpu").to(actions.device)
-            if valid is not None:
-                scores = scores.masked_fill(~valid.reshape(B, T), -1.0)
-            steps = scores.topk(self.decoder_steps, dim=1).indices
+        steps = loss_steps(B, T, self.decoder_steps, valid, generator, actions.device)
         rows = torch.arange(B, device=actions.device).unsqueeze(-1)
         if self.history is None:  # encode the frames of the sampled steps only
             z = self._encode(batch, (rows * T + steps).flatten())

@@ -83,6 +83,32 @@ def chunk_targets(
     return chunks, pad
 
 
+def loss_steps(
+    B: int,
+    T: int,
+    decoder_steps: int | None,
+    valid: torch.Tensor | None,
+    generator: torch.Generator | None,
+    device: torch.device,
+) -> torch.Tensor:
+    """The steps ``[B, n]`` whose chunks enter a loss: ``decoder_steps`` distinct random valid
+    steps per row (drawn on the CPU from ``generator``), or every step (``None`` or >= T).
+
+    Examples:
+        >>> loss_steps(2, 5, None, None, None, torch.device("cpu")).tolist()[0]
+        [0, 1, 2, 3, 4]
+        >>> valid = torch.tensor([[True, True, False, False, False]])
+        >>> sorted(loss_steps(1, 5, 2, valid, None, torch.device("cpu")).tolist()[0])
+        [0, 1]
+    """
+    if decoder_steps is None or decoder_steps >= T:
+        return torch.arange(T, device=device).expand(B, T)
+    scores = torch.rand(B, T, generator=generator, device="cpu").to(device)
+    if valid is not None:
+        scores = scores.masked_fill(~valid.reshape(B, T), -1.0)
+    return scores.topk(decoder_steps, dim=1).indices
+
+
 class ReCATPolicy(TensorDictSequential):
     """Encoder, memory and chunked flow-matching decoder as one TorchRL policy."""
 
@@ -104,6 +130,7 @@ class ReCATPolicy(TensorDictSequential):
             execute=execute,
             num_steps=num_steps,
             m_key=memory.out_keys[0] if memory is not None else None,
+            m_valid_key=getattr(memory, "valid_key", None),
         )
         super().__init__(*[m for m in (encoder, memory, queue) if m is not None])
         self.encoder, self.memory, self.queue = encoder, memory, queue
@@ -233,17 +260,20 @@ class ReCATPolicy(TensorDictSequential):
             if self.memory is not None:
                 self.memory(td)
         chunks, pad = chunk_targets(actions, is_init, self.decoder.horizon, valid)
-        steps = torch.arange(T, device=actions.device).expand(B, T)
-        if self.decoder_steps is not None and self.decoder_steps < T:
-            scores = torch.rand(B, T, generator=generator, device="cpu").to(actions.device)
-            if valid is not None:
-                scores = scores.masked_fill(~valid.reshape(B, T), -1.0)
-            steps = scores.topk(self.decoder_steps, dim=1).indices
+        steps = loss_steps(B, T, self.decoder_steps, valid, generator, actions.device)
         rows = torch.arange(B, device=actions.device).unsqueeze(-1)
         z = td.get(keys.Z)[rows, steps].flatten(0, 1)
-        m_key = self.queue.m_key
+        m_key, m_valid_key = self.queue.m_key, self.queue.m_valid_key
         m = td.get(m_key)[rows, steps].flatten(0, 1) if m_key is not None else None
+        m_pad = None
+        if m_valid_key is not None:
+            m_pad = ~td.get(m_valid_key)[rows, steps].flatten(0, 1)
         target = self.normalizer.normalize(chunks[rows, steps].flatten(0, 1))
         return self.decoder.loss(
-            target, z, m, pad_mask=pad[rows, steps].flatten(0, 1), generator=generator
+            target,
+            z,
+            m,
+            pad_mask=pad[rows, steps].flatten(0, 1),
+            generator=generator,
+            **({"m_pad": m_pad} if m_pad is not None else {}),
         )
