@@ -41,7 +41,9 @@ def test_train_resume_eval_cycle(demos, tmp_path):
     args = ["train", "--data", str(demos), *TINY, *TRAIN, "--train.out-dir", str(run)]
     assert main([*args, "--train.steps", "2"]) == 0
     assert (run / "checkpoints" / "step_2" / "model.safetensors").exists()
-    assert json.loads((run / "run_config.json").read_text())["policy"]["preset"] == "tiny"
+    saved = json.loads((run / "run_config.json").read_text())["policy"]
+    assert saved["preset"] == "tiny"  # and the dataset's dimensions and cameras, resolved:
+    assert (saved["action_dim"], saved["state_dim"], saved["cameras"]) == (8, 8, ["side", "wrist"])
     assert main([*args, "--train.steps", "3", "--resume"]) == 0  # continues from step 2
     assert (run / "checkpoints" / "step_3").exists()
     out = tmp_path / "eval"
@@ -102,3 +104,15 @@ def test_bad_input_exits_non_zero_and_overwrites_nothing(demos, tmp_path, capsys
     assert "--train.steps" in capsys.readouterr().err
     assert main(["frobnicate"]) == 2
     assert "unknown command 'frobnicate'" in capsys.readouterr().err
+
+
+def test_policy_config_takes_what_the_dataset_has_and_refuses_what_it_lacks(demos):
+    from recat_rl.training.imitation import EpisodeBatches, PolicyConfig
+
+    data = EpisodeBatches(demos, batch_size=1)
+    resolved = PolicyConfig(preset="tiny", cameras=("wrist",)).for_data(data)
+    assert (resolved.action_dim, resolved.state_dim, resolved.cameras) == (8, 8, ("wrist",))
+    with pytest.raises(ValueError, match=r"\['front'\] are not in the dataset"):
+        PolicyConfig(cameras=("front", "side")).for_data(data)
+    with pytest.raises(ValueError, match="state_dim=9"):
+        PolicyConfig(state_dim=9).for_data(data)

@@ -38,6 +38,8 @@ from recat_rl.training.config import TrainConfig
 from recat_rl.training.trainer import Trainer
 
 POLICIES = ("recat", "diffusion")
+# without a dataset to read them from: the PyBullet Panda tasks' (joint targets + gripper width)
+DEFAULT_ACTION_DIM, DEFAULT_STATE_DIM, DEFAULT_CAMERAS = 8, 8, ("side", "wrist")
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,12 @@ class PolicyConfig:
     """gated_retrieval: slots of the FIFO store of past features"""
     retrieval_every: int = 10
     """gated_retrieval: write z to the store every this many steps"""
-    action_dim: int = 8
-    state_dim: int = 8
-    cameras: tuple[str, ...] = ("side", "wrist")
+    action_dim: int | None = None
+    """action dimension (default: the dataset's in training, else 8, the PyBullet Panda's)"""
+    state_dim: int | None = None
+    """proprioception dimension (default: the dataset's, else 8)"""
+    cameras: tuple[str, ...] | None = None
+    """camera names (default: the dataset's, else side and wrist)"""
     image_size: int | None = None
     """camera resolution (default: the preset's)"""
     execute: int = 4
@@ -136,9 +141,9 @@ class PolicyConfig:
             dec = {"conditioning": self.conditioning, "memory_dropout": self.memory_dropout}
         policy = ReCATPolicy.from_preset(
             self.preset,
-            action_dim=self.action_dim,
-            cameras=self.cameras,
-            state_dim=self.state_dim,
+            action_dim=self.action_dim or DEFAULT_ACTION_DIM,
+            cameras=self.cameras or DEFAULT_CAMERAS,
+            state_dim=self.state_dim or DEFAULT_STATE_DIM,
             memory=self.memory,
             memory_options=options,
             encoder_options=enc,
@@ -156,17 +161,36 @@ class PolicyConfig:
             history = {"window": self.history_window, "stride": self.history_stride}
         return DiffusionPolicy.from_preset(
             self.preset,
-            action_dim=self.action_dim,
-            cameras=self.cameras,
-            state_dim=self.state_dim,
+            action_dim=self.action_dim or DEFAULT_ACTION_DIM,
+            cameras=self.cameras or DEFAULT_CAMERAS,
+            state_dim=self.state_dim or DEFAULT_STATE_DIM,
             history=history,
             encoder_options={} if self.image_size is None else {"image_size": self.image_size},
             decoder_steps=self.decoder_steps,
         )
 
+    def for_data(self, data: EpisodeBatches) -> PolicyConfig:
+        """This configuration with the dimensions and cameras a dataset has filled in where
+        they are unset; a set one that the dataset contradicts is a ``ValueError``."""
+        found = {"action_dim": data.action_dim, "state_dim": data.state_dim}
+        for name, value in found.items():
+            given = getattr(self, name)
+            if given is not None and given != value:
+                raise ValueError(
+                    f"data: the dataset's {name.split('_')[0]}s have dimension {value}, the "
+                    f"policy expects {name}={given}"
+                )
+        missing = sorted(set(self.cameras or ()) - set(data.cameras))
+        if missing:
+            raise ValueError(
+                f"cameras: {missing} are not in the dataset; it has cameras {list(data.cameras)}"
+            )
+        return dataclasses.replace(self, **found, cameras=self.cameras or data.cameras)
+
     def to_dict(self) -> dict:
         """JSON-ready (tuples as lists), as saved in ``config.json``."""
-        return {**dataclasses.asdict(self), "cameras": list(self.cameras)}
+        cameras = None if self.cameras is None else list(self.cameras)
+        return {**dataclasses.asdict(self), "cameras": cameras}
 
     @classmethod
     def from_dict(cls, data: dict) -> PolicyConfig:
@@ -175,7 +199,8 @@ class PolicyConfig:
         if unknown:
             raise ValueError(f"policy config: unknown fields {unknown}; expected {sorted(known)}")
         data = dict(data)
-        data["cameras"] = tuple(data.get("cameras", cls.cameras))
+        if data.get("cameras") is not None:
+            data["cameras"] = tuple(data["cameras"])
         if isinstance(data.get("memory"), bool):  # config.json written before the memory kinds
             data["memory"] = "recat" if data["memory"] else "none"
         return cls(**data)
@@ -203,6 +228,15 @@ class EpisodeBatches:
     @property
     def action_dim(self) -> int:
         return self.data.get(keys.ACTION).shape[-1]
+
+    @property
+    def state_dim(self) -> int:
+        return self.data.get(keys.STATE).shape[-1]
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Camera names, in the dataset's order."""
+        return tuple(self.data.get(keys.IMAGE).keys())
 
     def __call__(self, step: int, generator: torch.Generator) -> TensorDictBase:
         picks = torch.randint(len(self.spans), (self.batch_size,), generator=generator).tolist()
@@ -232,18 +266,15 @@ class ImitationConfig:
 def train(config: ImitationConfig) -> dict:
     """Run (or resume) one imitation run; returns the trainer's summary."""
     batches = EpisodeBatches(config.data, config.train.batch_size)
-    if batches.action_dim != config.policy.action_dim:
-        raise ValueError(
-            f"data: the dataset's actions have dimension {batches.action_dim}, the policy expects "
-            f"action_dim={config.policy.action_dim}"
-        )
-    policy = config.policy.build()
+    policy_config = config.policy.for_data(batches)
+    policy = policy_config.build()
     policy.set_normalization(dataset_stats(config.data)[keys.ACTION])
     out = Path(config.train.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "run_config.json", _jsonable(dataclasses.asdict(config)))
+    resolved = dataclasses.replace(config, policy=policy_config)
+    write_json_atomic(out / "run_config.json", _jsonable(dataclasses.asdict(resolved)))
     trainer = Trainer(
-        policy, policy.loss, batches, config.train, model_config=config.policy.to_dict()
+        policy, policy.loss, batches, config.train, model_config=policy_config.to_dict()
     )
     return trainer.fit(resume=config.resume)
 
