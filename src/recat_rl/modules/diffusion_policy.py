@@ -64,15 +64,15 @@ from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.envs import Compose
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.history import ShortHistory
-from recat_rl.modules.policy import chunk_targets, loss_steps
+from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, loss_steps
+from recat_rl.nn import parameter_counts
 from recat_rl.nn.flow_matching import flow_matching_loss
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.nn.resnet import ResNet18
@@ -261,8 +261,7 @@ class DiffusionDecoder(nn.Module):
 
     def num_parameters(self) -> tuple[int, int]:
         """``(total, trainable)`` parameter counts."""
-        ps = list(self.parameters())
-        return sum(p.numel() for p in ps), sum(p.numel() for p in ps if p.requires_grad)
+        return parameter_counts(self)
 
     def extra_repr(self) -> str:
         return (
@@ -369,7 +368,7 @@ class DPObservationEncoder(TensorDictModuleBase):
         return tensordict
 
 
-class DiffusionPolicy(TensorDictSequential):
+class DiffusionPolicy(ChunkedPolicy):
     """The DP baseline: :class:`DPObservationEncoder` and a :class:`ChunkedActionQueue` over a
     :class:`DiffusionDecoder` (see the module docstring). Same interface as ``ReCATPolicy``:
     ``loss(batch, generator)``, ``set_normalization``, ``normalizer``, ``seed``,
@@ -422,14 +421,6 @@ class DiffusionPolicy(TensorDictSequential):
         self.encoder, self.history, self.queue = encoder, history, queue
         self.decoder_steps = decoder_steps
 
-    @property
-    def decoder(self) -> DiffusionDecoder:
-        return self.queue.decoder
-
-    @property
-    def normalizer(self) -> ActionNormalizer:
-        return self.queue.normalizer
-
     @classmethod
     def from_preset(
         cls,
@@ -463,11 +454,6 @@ class DiffusionPolicy(TensorDictSequential):
         )
         return cls(encoder, decoder, hist, **policy_options)
 
-    def num_parameters(self) -> tuple[int, int]:
-        """``(total, trainable)`` parameter counts."""
-        ps = list(self.parameters())
-        return sum(p.numel() for p in ps), sum(p.numel() for p in ps if p.requires_grad)
-
     def summary(self) -> str:
         """One line: parts, widths and parameter counts."""
         total, trainable = self.num_parameters()
@@ -479,17 +465,6 @@ class DiffusionPolicy(TensorDictSequential):
             f"k={self.queue.execute}, DDIM steps={self.queue.num_steps}, history={hist}): "
             f"{total / 1e6:.2f}M params, {trainable / 1e6:.2f}M trainable"
         )
-
-    def seed(self, seed: int) -> None:
-        """Seed the sampling noise."""
-        self.queue.seed(seed)
-
-    def make_tensordict_primer(self) -> Compose:
-        """Primers of the history window (DP-H) and of the action queue."""
-        primers = [self.queue.make_tensordict_primer()]
-        if self.history is not None:
-            primers.insert(0, self.history.make_tensordict_primer())
-        return Compose(*primers)
 
     def _check_normalization(self, mode: str | None = None) -> None:
         """``mode`` (default: the normalizer's) must map actions into DDIM's clip range."""

@@ -40,13 +40,14 @@ from collections.abc import Mapping, Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.envs import Compose, TensorDictPrimer
+from torchrl.envs import Compose
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
+from recat_rl.nn import parameter_counts
 from recat_rl.nn.decoder import FlowMatchingDecoder
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.ops._checks import segment_ids
@@ -109,7 +110,44 @@ def loss_steps(
     return scores.topk(decoder_steps, dim=1).indices
 
 
-class ReCATPolicy(TensorDictSequential):
+class ChunkedPolicy(TensorDictSequential):
+    """What every chunked imitation policy here shares (``ReCATPolicy``, ``DiffusionPolicy``):
+    a sequence of TensorDict modules ending in a :class:`ChunkedActionQueue` (``self.queue``),
+    with ``decoder`` / ``normalizer``, parameter counts, seeding and the primers of its stateful
+    parts. Subclasses give ``loss(batch, generator)`` and ``summary()``.
+    """
+
+    queue: ChunkedActionQueue
+
+    @property
+    def decoder(self):
+        """The queue's chunk sampler (``horizon``, ``action_dim``, ``sample``)."""
+        return self.queue.decoder
+
+    @property
+    def normalizer(self) -> ActionNormalizer:
+        return self.queue.normalizer
+
+    def num_parameters(self) -> tuple[int, int]:
+        """``(total, trainable)`` parameter counts."""
+        return parameter_counts(self)
+
+    def seed(self, seed: int) -> None:
+        """Seed the sampling noise of the decoder: the same seed gives the same rollout."""
+        self.queue.seed(seed)
+
+    def make_tensordict_primer(self) -> Compose:
+        """Primers of every stateful part, in order (memory or history, then the queue)."""
+        return Compose(
+            *[
+                m.make_tensordict_primer()
+                for m in self.module
+                if hasattr(m, "make_tensordict_primer")
+            ]
+        )
+
+
+class ReCATPolicy(ChunkedPolicy):
     """Encoder, memory and chunked flow-matching decoder as one TorchRL policy."""
 
     def __init__(
@@ -135,15 +173,6 @@ class ReCATPolicy(TensorDictSequential):
         super().__init__(*[m for m in (encoder, memory, queue) if m is not None])
         self.encoder, self.memory, self.queue = encoder, memory, queue
         self.decoder_steps = decoder_steps
-
-    # -- parts -------------------------------------------------------------------------
-    @property
-    def decoder(self) -> FlowMatchingDecoder:
-        return self.queue.decoder
-
-    @property
-    def normalizer(self) -> ActionNormalizer:
-        return self.queue.normalizer
 
     @classmethod
     def from_preset(
@@ -190,11 +219,6 @@ class ReCATPolicy(TensorDictSequential):
         )
         return cls(encoder, mem, decoder, **policy_options)
 
-    def num_parameters(self) -> tuple[int, int]:
-        """``(total, trainable)`` parameter counts."""
-        ps = list(self.parameters())
-        return sum(p.numel() for p in ps), sum(p.numel() for p in ps if p.requires_grad)
-
     def summary(self) -> str:
         """One line: parts, widths and parameter counts."""
         total, trainable = self.num_parameters()
@@ -208,17 +232,6 @@ class ReCATPolicy(TensorDictSequential):
             f"conditioning={self.decoder.conditioning}): {total / 1e6:.2f}M params, "
             f"{trainable / 1e6:.2f}M trainable"
         )
-
-    def seed(self, seed: int) -> None:
-        """Seed the sampling noise of the decoder."""
-        self.queue.seed(seed)
-
-    def make_tensordict_primer(self) -> Compose:
-        """Primers of every stateful part (memory states and the action queue)."""
-        primers: list[TensorDictPrimer] = [self.queue.make_tensordict_primer()]
-        if self.memory is not None:
-            primers.insert(0, self.memory.make_tensordict_primer())
-        return Compose(*primers)
 
     def set_normalization(self, stats: Mapping[str, torch.Tensor], mode: str | None = None) -> None:
         """Load action statistics (``mean``/``std``, ``min``/``max`` or ``q01``/``q99``) into the

@@ -49,6 +49,12 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+def parameter_counts(module: nn.Module) -> tuple[int, int]:
+    """``(total, trainable)`` parameter counts of ``module``."""
+    ps = list(module.parameters())
+    return sum(p.numel() for p in ps), sum(p.numel() for p in ps if p.requires_grad)
+
+
 def match_width(rule: str, d_model: int, param_budget: int, **options) -> dict:
     """Options for ``rule`` whose width option makes its parameter count closest to the budget.
 

@@ -60,6 +60,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from recat_rl.nn import parameter_counts
 from recat_rl.nn.flow_matching import (
     TAU_DISTRIBUTIONS,
     euler_sample,
@@ -483,8 +484,7 @@ class FlowMatchingDecoder(nn.Module):
 
     def num_parameters(self) -> tuple[int, int]:
         """``(total, trainable)`` parameter counts."""
-        params = list(self.parameters())
-        return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
+        return parameter_counts(self)
 
     def extra_repr(self) -> str:
         return (
