@@ -72,14 +72,9 @@ from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, loss_steps
-from recat_rl.nn import parameter_counts
-from recat_rl.nn.flow_matching import flow_matching_loss
+from recat_rl.nn.diffusion import DiffusionDecoder, preset_options
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.nn.resnet import ResNet18
-from recat_rl.nn.unet1d import ConditionalUnet1D
-from recat_rl.ops._checks import check_shape
-
-PREDICTIONS = ("epsilon", "sample")
 
 # keyword arguments of DPObservationEncoder / DiffusionDecoder per preset
 ENCODER_PRESETS: dict[str, dict] = {
@@ -90,184 +85,6 @@ ENCODER_PRESETS: dict[str, dict] = {
     # tests and the CPU demo: width 8 at 32 px
     "tiny": dict(image_size=32, resnet={"width": 8, "stem": "cifar"}, state_width=16),
 }
-DECODER_PRESETS: dict[str, dict] = {
-    "paper": dict(horizon=16, dims=(256, 512, 1024), kernel_size=5, num_groups=8, step_dim=256),
-    "small": dict(horizon=16, dims=(64, 128, 256), kernel_size=5, num_groups=8, step_dim=64),
-    "tiny": dict(horizon=16, dims=(32, 64, 128), kernel_size=5, num_groups=8, step_dim=32),
-}
-
-
-def _preset(presets: Mapping[str, dict], name: str) -> dict:
-    if name not in presets:
-        raise ValueError(f"name: unknown preset {name!r}; expected one of {sorted(presets)}")
-    return dict(presets[name])
-
-
-class DiffusionDecoder(nn.Module):
-    """DDPM loss and DDIM sampler of a normalized chunk ``[B, K, d_a]`` given ``z [B, cond_dim]``,
-    with a :class:`~recat_rl.nn.unet1d.ConditionalUnet1D` denoiser (see the module docstring).
-
-    The sampling interface is :class:`~recat_rl.nn.decoder.FlowMatchingDecoder`'s
-    (``horizon``, ``action_dim``, ``sample(z, m, num_steps, generator)``), which is what
-    :class:`ChunkedActionQueue` calls; ``num_steps`` counts DDIM steps. ``z`` is
-    ``[B, cond_dim]`` or a window ``[B, n, D]`` with ``n * D = cond_dim``, flattened (DP-H). DP
-    has no memory path: ``m`` must be ``None``.
-
-    Args:
-        action_dim: ``d_a``.
-        cond_dim: width of ``z``.
-        horizon: ``K``, a multiple of ``2^(len(dims) - 1)``.
-        dims, kernel_size, num_groups, step_dim: the U-Net's.
-        num_train_timesteps: ``T_train`` of the DDPM schedule.
-        beta_schedule: ``diffusers``' beta schedule name.
-        prediction_type: ``"epsilon"`` (the noise) or ``"sample"`` (the clean chunk).
-        clip_sample: DDIM clips the predicted clean chunk to ``[-clip, clip]`` (``None``: no clip).
-    """
-
-    def __init__(
-        self,
-        action_dim: int,
-        cond_dim: int,
-        horizon: int = 16,
-        dims: Sequence[int] = (256, 512, 1024),
-        kernel_size: int = 5,
-        num_groups: int = 8,
-        step_dim: int = 256,
-        *,
-        num_train_timesteps: int = 100,
-        beta_schedule: str = "squaredcos_cap_v2",
-        prediction_type: str = "epsilon",
-        clip_sample: float | None = 1.0,
-    ) -> None:
-        super().__init__()
-        if prediction_type not in PREDICTIONS:
-            raise ValueError(
-                f"prediction_type: expected one of {list(PREDICTIONS)}, got {prediction_type!r}"
-            )
-        if not isinstance(num_train_timesteps, int) or num_train_timesteps < 2:
-            raise ValueError(
-                f"num_train_timesteps: expected an int >= 2, got {num_train_timesteps!r}"
-            )
-        if clip_sample is not None and not clip_sample > 0:
-            raise ValueError(f"clip_sample: expected a positive bound or None, got {clip_sample!r}")
-        self.unet = ConditionalUnet1D(action_dim, cond_dim, dims, kernel_size, num_groups, step_dim)
-        if not isinstance(horizon, int) or horizon < 1 or horizon % self.unet.horizon_multiple:
-            raise ValueError(
-                f"horizon: expected a positive multiple of {self.unet.horizon_multiple} "
-                f"(the U-Net halves K {len(self.unet.dims) - 1} times), got {horizon!r}"
-            )
-        self.action_dim, self.cond_dim, self.horizon = action_dim, cond_dim, horizon
-        self.num_train_timesteps, self.prediction_type = num_train_timesteps, prediction_type
-        self.clip_sample = clip_sample
-        schedule = dict(
-            num_train_timesteps=num_train_timesteps,
-            beta_schedule=beta_schedule,
-            prediction_type=prediction_type,
-            clip_sample=clip_sample is not None,
-            clip_sample_range=1.0 if clip_sample is None else float(clip_sample),
-        )
-        # imported here: diffusers takes ~1 s to import, and recat_rl.modules exports this class
-        from diffusers import DDIMScheduler, DDPMScheduler
-
-        self.train_scheduler = DDPMScheduler(**schedule)
-        self.sample_scheduler = DDIMScheduler(**schedule)
-
-    @classmethod
-    def from_preset(
-        cls, name: str, *, action_dim: int, cond_dim: int, **overrides
-    ) -> DiffusionDecoder:
-        """The ``paper``, ``small`` or ``tiny`` U-Net (``DECODER_PRESETS``), overridable."""
-        return cls(action_dim, cond_dim, **{**_preset(DECODER_PRESETS, name), **overrides})
-
-    def _cond(self, z: torch.Tensor, m: torch.Tensor | None, batch: int | None) -> torch.Tensor:
-        """Checked ``z`` as ``[B, cond_dim]`` (a window ``[B, n, D]`` flattened)."""
-        if m is not None:
-            raise ValueError("m: the Diffusion Policy has no memory path; expected None")
-        if isinstance(z, torch.Tensor) and z.dim() == 3:
-            z = z.flatten(1)
-        check_shape("z", z, (batch, self.cond_dim), ("B", "cond_dim = n * D"))
-        return z
-
-    def _denoise(self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.unet(x, t.to(x.dtype) / self.num_train_timesteps, z)
-
-    def loss(
-        self,
-        actions: torch.Tensor,
-        z: torch.Tensor,
-        m: torch.Tensor | None = None,
-        pad_mask: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
-        """DDPM loss of normalized ``actions [B, K, d_a]`` given ``z [B, cond_dim]``.
-
-        Draws, in this order from ``generator``: ``eps ~ N(0, I)`` of the chunk's shape and the
-        steps ``t [B]`` uniform in ``{0 .. T_train - 1}``. ``pad_mask [B, K]`` (True = past the
-        episode end): padded actions are replaced by 0 before noising and excluded from the
-        mean; all-padded gives 0.
-        """
-        check_shape("actions", actions, (None, self.horizon, self.action_dim), ("B", "K", "d_a"))
-        B = actions.shape[0]
-        z = self._cond(z, m, B)
-        if pad_mask is not None:
-            check_shape("pad_mask", pad_mask, (B, self.horizon), ("B", "K"))
-            if pad_mask.dtype != torch.bool:
-                raise ValueError(f"pad_mask: expected dtype torch.bool, got {pad_mask.dtype}")
-            actions = actions.masked_fill(pad_mask[..., None], 0.0)
-        noise = torch.randn(
-            actions.shape, generator=generator, device=actions.device, dtype=actions.dtype
-        )
-        t = torch.randint(
-            self.num_train_timesteps, (B,), generator=generator, device=actions.device
-        )
-        noisy = self.train_scheduler.add_noise(actions, noise, t)
-        target = noise if self.prediction_type == "epsilon" else actions
-        pred = self._denoise(noisy, t, z)
-        # the masked mean of |pred - target|^2 (flow_matching_loss with zero "noise")
-        return flow_matching_loss(pred, torch.zeros_like(target), target, pad_mask)
-
-    @torch.no_grad()
-    def sample(
-        self,
-        z: torch.Tensor,
-        m: torch.Tensor | None = None,
-        num_steps: int = 10,
-        generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
-        """A normalized chunk ``[B, K, d_a]``: ``num_steps`` DDIM steps (``eta = 0``) from noise
-        drawn from ``generator``, on the device and dtype of the parameters, without autograd."""
-        if not isinstance(num_steps, int) or not 1 <= num_steps <= self.num_train_timesteps:
-            raise ValueError(
-                f"num_steps: expected an int in [1, T_train={self.num_train_timesteps}], "
-                f"got {num_steps!r}"
-            )
-        z = self._cond(z, m, None)
-        p = next(self.unet.parameters())
-        x = torch.randn(
-            z.shape[0],
-            self.horizon,
-            self.action_dim,
-            generator=generator,
-            device=p.device,
-            dtype=p.dtype,
-        )
-        z = z.to(p.dtype)
-        scheduler = self.sample_scheduler
-        scheduler.set_timesteps(num_steps, device=p.device)
-        for t in scheduler.timesteps:
-            eps = self._denoise(x, t.expand(x.shape[0]), z)
-            x = scheduler.step(eps, int(t), x, eta=0.0).prev_sample
-        return x
-
-    def num_parameters(self) -> tuple[int, int]:
-        """``(total, trainable)`` parameter counts."""
-        return parameter_counts(self)
-
-    def extra_repr(self) -> str:
-        return (
-            f"horizon={self.horizon}, T_train={self.num_train_timesteps}, "
-            f"prediction_type={self.prediction_type!r}, clip_sample={self.clip_sample}"
-        )
 
 
 class DPObservationEncoder(TensorDictModuleBase):
@@ -439,7 +256,7 @@ class DiffusionPolicy(ChunkedPolicy):
         overridden by ``encoder_options`` / ``decoder_options``; ``policy_options`` go to the
         constructor. ``history``: DP-H, ``True`` (the paper's window: 8 frames at stride 10) or
         options of :class:`ShortHistory` (``window``, ``stride``); ``None`` / ``False``: DP."""
-        enc = {**_preset(ENCODER_PRESETS, name), **dict(encoder_options or {})}
+        enc = {**preset_options(ENCODER_PRESETS, name), **dict(encoder_options or {})}
         encoder = DPObservationEncoder(cameras, state_dim, **enc)
         hist = None
         if history is not None and history is not False:
