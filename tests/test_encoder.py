@@ -282,7 +282,7 @@ def test_bad_images(enc):
     _raises(enc, td, r"wrist.*missing.*\[\*B=\[2\], 3, 32, 32\]")
     td = frames((2,))
     td.set(keys.image("side"), torch.zeros(2, 3, 16, 16, dtype=torch.uint8))
-    _raises(enc, td, r"side.*expected shape.*3, 32, 32.*got \(2, 3, 16, 16\)")
+    _raises(enc, td, r"side.*expected a camera image of shape.*3, 32, 32.*got \(2, 3, 16, 16\)")
     td = frames((2,))
     td.set(keys.image("side"), torch.zeros(2, 3, 32, 32, dtype=torch.int64))
     _raises(enc, td, r"side.*dtype uint8")

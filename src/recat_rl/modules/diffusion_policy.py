@@ -71,6 +71,7 @@ from torchrl.modules import set_recurrent_mode
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.history import ShortHistory
+from recat_rl.modules.observations import camera_frames, proprio_frames
 from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, loss_steps
 from recat_rl.nn.diffusion import DiffusionDecoder, preset_options
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
@@ -144,33 +145,11 @@ class DPObservationEncoder(TensorDictModuleBase):
         self.in_keys, self.out_keys = list(in_keys), list(out_keys)
 
     def _image(self, td: TensorDictBase, key) -> torch.Tensor:
-        bs, size = tuple(td.batch_size), self.image_size
-        expected = f"[*B={list(bs)}, 3, {size}, {size}] uint8, or float in [0, 1]"
-        img = td.get(key, None)
-        if not isinstance(img, torch.Tensor) or tuple(img.shape) != (*bs, 3, size, size):
-            got = tuple(img.shape) if isinstance(img, torch.Tensor) else img
-            raise ValueError(f"{key}: expected a camera image of shape {expected}, got {got}")
-        dtype = self.proprio[0].weight.dtype
-        if img.dtype == torch.uint8:
-            img = img.to(dtype) / 255
-        elif not img.is_floating_point() or not bool(((img >= 0) & (img <= 1)).all()):
-            raise ValueError(f"{key}: expected {expected}, got {img.dtype} values outside it")
-        return img.reshape(-1, 3, size, size).to(dtype)
+        return camera_frames(td, key, self.image_size, self.proprio[0].weight.dtype)
 
     def _state(self, td: TensorDictBase) -> torch.Tensor:
-        key, bs, d = self.in_keys[-1], tuple(td.batch_size), self.state_dim
-        state = td.get(key, None)
-        if (
-            not isinstance(state, torch.Tensor)
-            or tuple(state.shape) != (*bs, d)
-            or not state.is_floating_point()
-        ):
-            got = (state.dtype, tuple(state.shape)) if isinstance(state, torch.Tensor) else state
-            raise ValueError(
-                f"{key}: expected proprioception of shape [*B={list(bs)}, state_dim={d}] float, "
-                f"got {got}"
-            )
-        return state.reshape(-1, d).to(self.proprio[0].weight.dtype)
+        dtype = self.proprio[0].weight.dtype
+        return proprio_frames(td, self.in_keys[-1], self.state_dim, dtype)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         bs = tuple(tensordict.batch_size)

@@ -70,6 +70,7 @@ from torch import nn
 from torch.nn.utils.rnn import pad_sequence
 
 from recat_rl import keys
+from recat_rl.modules.observations import camera_frames, proprio_frames
 from recat_rl.nn.backbones import (
     ByteTextEncoder,
     ConvPatchVision,
@@ -326,46 +327,15 @@ class ObservationEncoder(TensorDictModuleBase):
     # -- input reading ------------------------------------------------------------------------
     def _images(self, td: TensorDictBase) -> torch.Tensor:
         """Every camera, as float in [0, 1]: ``[n * num_cameras, 3, H, W]``, frame-major."""
-        bs, size = tuple(td.batch_size), self.image_size
-        expected = f"[*B={list(bs)}, 3, {size}, {size}] uint8, or float in [0, 1]"
         dtype = self.text_type.dtype
-        images = []
-        for key in self.in_keys[: len(self.cameras)]:
-            img = td.get(key, None)
-            if img is None:
-                raise ValueError(f"{key}: missing camera image; expected {expected}")
-            if not isinstance(img, torch.Tensor) or tuple(img.shape) != (*bs, 3, size, size):
-                shape = tuple(img.shape) if isinstance(img, torch.Tensor) else type(img)
-                raise ValueError(f"{key}: expected shape {expected}, got {shape}")
-            if img.dtype == torch.uint8:
-                img = img.to(dtype) / 255
-            elif img.is_floating_point():
-                lo, hi = torch.aminmax(img)
-                if not (lo >= 0 and hi <= 1):
-                    raise ValueError(
-                        f"{key}: float images must lie in [0, 1] (got min {lo.item():.3g}, "
-                        f"max {hi.item():.3g}); expected {expected}"
-                    )
-                img = img.to(dtype)
-            else:
-                raise ValueError(f"{key}: expected dtype uint8 or a float dtype, got {img.dtype}")
-            images.append(img.reshape(-1, 3, size, size))
+        images = [
+            camera_frames(td, key, self.image_size, dtype)
+            for key in self.in_keys[: len(self.cameras)]
+        ]
         return torch.stack(images, dim=1).flatten(0, 1)
 
     def _state(self, td: TensorDictBase) -> torch.Tensor:
-        key, bs, d = self.in_keys[-2], tuple(td.batch_size), self.config.state_dim
-        state = td.get(key, None)
-        expected = f"[*B={list(bs)}, state_dim={d}] float"
-        if not isinstance(state, torch.Tensor) or tuple(state.shape) != (*bs, d):
-            got = tuple(state.shape) if isinstance(state, torch.Tensor) else state
-            raise ValueError(f"{key}: expected proprioception of shape {expected}, got {got}")
-        if not state.is_floating_point():
-            raise ValueError(f"{key}: expected a float dtype, got {state.dtype}")
-        if not bool(torch.isfinite(state).all()):
-            raise ValueError(
-                f"{key}: proprioception contains NaN or inf; expected finite {expected}"
-            )
-        return state.reshape(-1, d).to(self.text_type.dtype)
+        return proprio_frames(td, self.in_keys[-2], self.config.state_dim, self.text_type.dtype)
 
     def _instructions(self, td: TensorDictBase) -> list[str]:
         key, bs = self.in_keys[-1], tuple(td.batch_size)
