@@ -374,3 +374,18 @@ def test_text_stride_pools_instruction_tokens():
     assert not torch.allclose(a, b)
     with pytest.raises(ValueError, match="text_stride"):
         ObservationEncoder.from_preset("tiny", text_stride=0)
+
+
+def test_without_cameras_the_frame_is_instruction_and_proprioception():
+    e = tiny(cameras=()).eval()
+    assert e.vision is None and e.in_keys == [keys.STATE, keys.INSTRUCTION]
+    td = frames((2, 3), cameras=())
+    with torch.no_grad():
+        z = e(td.clone())[keys.Z]
+        other = td.clone()
+        other[keys.STATE][0, 1] += 1.0
+        moved = e(other)[keys.Z]
+        text = e(frames((2, 3), cameras=(), text="push the cube"))[keys.Z]
+    assert z.shape == (2, 3, e.out_dim) and torch.isfinite(z).all()
+    assert not torch.allclose(moved[0, 1], z[0, 1]) and torch.equal(moved[1], z[1])
+    assert not torch.allclose(text, z)  # still instruction-conditioned

@@ -7,21 +7,23 @@ Needs the ``maniskill`` extra and a Vulkan device (lavapipe on CPU; ``scripts/in
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
+from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
 from recat_rl import keys
+from recat_rl.cli import main
 from recat_rl.data.collect import CollectConfig, ExpertPolicy, collect
 from recat_rl.envs import base_task, make_env, make_expert
 from recat_rl.envs.maniskill.env import ManiSkillEnv
 from recat_rl.envs.maniskill.experts import ManiSkillExpert
 from recat_rl.envs.maniskill.tasks import TASKS
 from recat_rl.evaluation.rollout import run_episodes
-from recat_rl.modules import ReCATPolicy, make_memory_cell
+from recat_rl.modules import ReCATPolicy
 from recat_rl.training.imitation import EpisodeBatches
 
 SIZE = 32  # the tiny preset's image size
@@ -40,18 +42,6 @@ def recat_policy(env, cameras) -> ReCATPolicy:
         {"mean": (spec.low + spec.high) / 2, "std": (spec.high - spec.low) / 4}
     )
     return policy
-
-
-def memory_agent(env) -> TensorDictSequential:
-    """A state-only TorchRL agent with a ReCAT memory cell (the ReCAT encoder needs a camera)."""
-    state_dim = env.observation_spec[keys.STATE].shape[-1]
-    action_dim = env.full_action_spec["action"].shape[-1]
-    embed = TensorDictModule(nn.Linear(state_dim, 16), [keys.STATE], ["embed"])
-    cell = make_memory_cell("mamba2", 16, in_key="embed", out_key="features", head_dim=8)
-    head = TensorDictModule(
-        nn.Sequential(nn.Linear(16, action_dim), nn.Tanh()), ["features"], ["action"]
-    )
-    return TensorDictSequential(embed, cell, head), cell
 
 
 @pytest.fixture(scope="module")
@@ -86,11 +76,11 @@ def test_rgb_rollout_with_the_recat_policy_in_a_collector(env_id, renderer):
 
 
 @pytest.mark.parametrize("env_id", TASK_IDS)
-def test_state_rollout_with_a_recat_memory_cell_in_a_collector(env_id):
+def test_state_rollout_with_the_recat_policy_in_a_collector(env_id):
     env = make_env(f"maniskill:{env_id}", obs_mode="state", max_steps=5)
     check_env_specs(env)
-    policy, cell = memory_agent(env)
-    env.append_transform(cell.make_tensordict_primer())
+    policy = recat_policy(env, cameras=())  # instruction and proprioception only
+    env.append_transform(policy.make_tensordict_primer())
     collector = Collector(env, policy, frames_per_batch=10, total_frames=10)
     batch = next(iter(collector))
     collector.shutdown()
@@ -100,6 +90,7 @@ def test_state_rollout_with_a_recat_memory_cell_in_a_collector(env_id):
     # the arm moves: joint positions (first entries of the state) change within an episode
     assert (state[4, :7] - state[0, :7]).abs().max() > 1e-4
     assert batch["next", "done"].reshape(-1).tolist() == [False] * 4 + [True] + [False] * 4 + [True]
+    assert torch.isfinite(batch["action"]).all() and batch[keys.M].shape == (10, 64)
     env.close()
 
 
@@ -176,6 +167,13 @@ def test_demonstrations_collect_into_the_dataset_layout(tmp_path):
     assert batch[keys.STATE].shape[:2] == batch["mask"].shape
     assert batch[keys.INSTRUCTION][0][0].startswith("touch the stove, wait two")
     assert batch["wait_ok"][batch["mask"]].any()
+    # recat-rl train takes the dataset as it takes a PyBullet one: dimensions and cameras from it
+    run = tmp_path / "run"
+    args = ["train", "--data", str(tmp_path), "--policy.preset", "tiny", "--train.steps", "1"]
+    args += ["--train.batch-size", "1", "--train.warmup-steps", "1", "--train.out-dir", str(run)]
+    assert main(args) == 0
+    saved = json.loads((run / "run_config.json").read_text())["policy"]
+    assert (saved["action_dim"], saved["cameras"]) == (4, [])
 
 
 def test_evaluation_runs_on_maniskill_task_names():

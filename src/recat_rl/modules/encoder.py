@@ -35,6 +35,9 @@ and version counter of every text-backbone parameter; an optimizer step, ``load_
 enabled the features are recomputed every call (once per distinct instruction in the batch), so
 gradients reach the LoRA / backbone weights.
 
+Without cameras (``cameras=()``, e.g. ManiSkill state observations) the frame is the
+instruction tokens and the proprioception token; no vision backbone is built.
+
 Bad input raises ``ValueError`` naming the key: a missing camera, an image not
 ``[*B, 3, H, W]`` uint8 or float in ``[0, 1]``, a state not ``[*B, state_dim]`` or not finite,
 an empty instruction or one over ``max_instruction_length`` tokens (unless
@@ -219,7 +222,7 @@ class ObservationEncoder(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         cams = tuple(config.cameras)
-        if not cams or len(set(cams)) != len(cams):
+        if len(set(cams)) != len(cams):
             raise ValueError(f"cameras: expected distinct camera names, got {cams!r}")
         if config.state_dim < 1:
             raise ValueError(f"state_dim: expected a positive int, got {config.state_dim}")
@@ -227,7 +230,9 @@ class ObservationEncoder(TensorDictModuleBase):
             raise ValueError(f"text_stride: expected a positive int, got {config.text_stride}")
         self.config, self.cameras, self.out_dim = config, cams, config.width
         D = config.width
-        if vision is None:
+        if not cams:  # state and instruction only (e.g. ManiSkill state observations)
+            vision = None
+        elif vision is None:
             vision = (
                 PretrainedVision(config.vision)
                 if config.vision is not None
@@ -250,18 +255,21 @@ class ObservationEncoder(TensorDictModuleBase):
         self.text_frozen = (
             config.text is not None if config.freeze_text is None else config.freeze_text
         )
-        self.vision = _adapt(vision, self.vision_frozen, config.vision_lora_rank)
         self.text = _adapt(text, self.text_frozen, config.text_lora_rank)
-        self.image_size = self.vision.image_size
-        self.compressor = TokenCompressor(
-            D,
-            self.vision.grid,
-            config.num_global,
-            config.window,
-            cond_dim=D,
-            in_dim=self.vision.out_dim,
-            num_heads=config.num_heads,
-        )
+        self.vision = self.compressor = None
+        self.image_size = config.image_size
+        if cams:
+            self.vision = _adapt(vision, self.vision_frozen, config.vision_lora_rank)
+            self.image_size = self.vision.image_size
+            self.compressor = TokenCompressor(
+                D,
+                self.vision.grid,
+                config.num_global,
+                config.window,
+                cond_dim=D,
+                in_dim=self.vision.out_dim,
+                num_heads=config.num_heads,
+            )
         self.text_proj = nn.Sequential(
             nn.LayerNorm(self.text.out_dim), nn.Linear(self.text.out_dim, D)
         )
@@ -315,7 +323,7 @@ class ObservationEncoder(TensorDictModuleBase):
         """As ``nn.Module.train``, but frozen backbones stay in eval mode."""
         super().train(mode)
         for backbone, frozen in ((self.vision, self.vision_frozen), (self.text, self.text_frozen)):
-            if frozen:
+            if frozen and backbone is not None:
                 backbone.eval()
         return self
 
@@ -438,7 +446,6 @@ class ObservationEncoder(TensorDictModuleBase):
         n, k = tensordict.batch_size.numel(), len(self.cameras)
         if n == 0:
             raise ValueError(f"tensordict: expected at least one frame, got batch_size {list(bs)}")
-        images = self._images(tensordict)
         state = self._state(tensordict)
         texts = self._instructions(tensordict)
         distinct = list(dict.fromkeys(texts))
@@ -451,11 +458,13 @@ class ObservationEncoder(TensorDictModuleBase):
             real = (~pad).unsqueeze(-1).to(tokens.dtype)
             pooled = (tokens * real).sum(dim=1) / real.sum(dim=1)
 
-        grad = contextlib.nullcontext() if _trainable(self.vision) else torch.no_grad()
-        with grad:
-            patches = self.vision(images)
-        cond = pooled[inverse].repeat_interleave(k, dim=0)
-        cams = self.compressor(patches, cond).unflatten(0, (n, k)) + self.camera_embed
+        cams = tokens.new_zeros(n, 0, 0, self.out_dim)
+        if k:
+            grad = contextlib.nullcontext() if _trainable(self.vision) else torch.no_grad()
+            with grad:
+                patches = self.vision(self._images(tensordict))
+            cond = pooled[inverse].repeat_interleave(k, dim=0)
+            cams = self.compressor(patches, cond).unflatten(0, (n, k)) + self.camera_embed
         seq = torch.cat([tokens[inverse], cams.flatten(1, 2), self.proprio(state)[:, None]], dim=1)
         if pad is not None:
             tail = torch.zeros(n, seq.shape[1] - pad.shape[1], dtype=torch.bool, device=pad.device)

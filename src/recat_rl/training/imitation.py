@@ -142,7 +142,7 @@ class PolicyConfig:
         policy = ReCATPolicy.from_preset(
             self.preset,
             action_dim=self.action_dim or DEFAULT_ACTION_DIM,
-            cameras=self.cameras or DEFAULT_CAMERAS,
+            cameras=DEFAULT_CAMERAS if self.cameras is None else self.cameras,
             state_dim=self.state_dim or DEFAULT_STATE_DIM,
             memory=self.memory,
             memory_options=options,
@@ -162,7 +162,7 @@ class PolicyConfig:
         return DiffusionPolicy.from_preset(
             self.preset,
             action_dim=self.action_dim or DEFAULT_ACTION_DIM,
-            cameras=self.cameras or DEFAULT_CAMERAS,
+            cameras=DEFAULT_CAMERAS if self.cameras is None else self.cameras,
             state_dim=self.state_dim or DEFAULT_STATE_DIM,
             history=history,
             encoder_options={} if self.image_size is None else {"image_size": self.image_size},
@@ -185,7 +185,8 @@ class PolicyConfig:
             raise ValueError(
                 f"cameras: {missing} are not in the dataset; it has cameras {list(data.cameras)}"
             )
-        return dataclasses.replace(self, **found, cameras=self.cameras or data.cameras)
+        cameras = data.cameras if self.cameras is None else self.cameras
+        return dataclasses.replace(self, **found, cameras=cameras)
 
     def to_dict(self) -> dict:
         """JSON-ready (tuples as lists), as saved in ``config.json``."""
@@ -235,8 +236,9 @@ class EpisodeBatches:
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        """Camera names, in the dataset's order."""
-        return tuple(self.data.get(keys.IMAGE).keys())
+        """Camera names, in the dataset's order (none for state observations)."""
+        images = self.data.get(keys.IMAGE, None)
+        return () if images is None else tuple(images.keys())
 
     def __call__(self, step: int, generator: torch.Generator) -> TensorDictBase:
         picks = torch.randint(len(self.spans), (self.batch_size,), generator=generator).tolist()
