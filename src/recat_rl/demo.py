@@ -30,7 +30,7 @@ DEMO = StudyConfig(
     tasks=("count",),
     methods=("recat", "no_memory"),
     demos=40,
-    steps=500,
+    steps=600,
     episodes=10,
 )
 

@@ -67,6 +67,8 @@ class StudyConfig:
     """training steps per policy"""
     batch_size: int = 2
     """episodes per training batch"""
+    decoder_steps: int | None = 64
+    """chunks per episode in each loss (None: every step)"""
     lr: float = 1e-3
     episodes: int = 10
     """evaluation rollouts per task and method"""
@@ -83,7 +85,10 @@ class StudyConfig:
         return [(task, method) for task in self.tasks for method in self.methods]
 
     def policy_config(self, method: str) -> PolicyConfig:
-        return method_config(method, PolicyConfig(preset=self.preset, image_size=self.image_size))
+        base = PolicyConfig(
+            preset=self.preset, image_size=self.image_size, decoder_steps=self.decoder_steps
+        )
+        return method_config(method, base)
 
     def env_options(self) -> dict[str, Any]:
         options: dict[str, Any] = {"image_size": self.image_size}
