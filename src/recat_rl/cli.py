@@ -12,6 +12,7 @@ Examples:
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
 
 # name -> ("module:function", one-line help)
@@ -48,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its per-buffer INFO lines
     module, func = COMMANDS[name][0].split(":")
     return int(getattr(importlib.import_module(module), func)(rest) or 0)
 
