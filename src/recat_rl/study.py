@@ -34,6 +34,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.evaluation.evaluate import evaluate
 from recat_rl.evaluation.report import combine_tasks, markdown_table, summary_table
@@ -126,8 +128,9 @@ def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, 
         aggregated = json.loads(info.read_text())["aggregated"]
         if aggregated["tasks"].get(task, {}).get("episodes") == cfg.episodes:
             return aggregated  # evaluated earlier with the same protocol
+    policy = load_policy(run).to("cuda" if torch.cuda.is_available() else "cpu")
     return evaluate(
-        load_policy(run),
+        policy,
         task,
         episodes=cfg.episodes,
         num_envs=cfg.num_envs,
