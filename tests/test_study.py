@@ -53,9 +53,14 @@ def test_the_demos_share_the_fixed_scene_and_evaluation_uses_it(study):
 
 def test_rerun_reuses_finished_work(study):
     cfg, result = study
+    done = [Path(cfg.out, t, m) for t, m in cfg.runs()]
+    stamps = {p: (p / "eval" / "eval_info.json").stat().st_mtime_ns for p in done}
+    steps = {p: sorted(x.name for x in (p / "checkpoints").iterdir()) for p in done}
     again = run_study(cfg)
     assert again["success"] == result["success"]
-    assert again["wall_time"]["total_s"] < result["wall_time"]["total_s"]
+    for p in done:  # neither retrained nor re-evaluated
+        assert (p / "eval" / "eval_info.json").stat().st_mtime_ns == stamps[p]
+        assert sorted(x.name for x in (p / "checkpoints").iterdir()) == steps[p]
 
 
 def test_unknown_method_fails_before_any_work(tmp_path, capsys):
