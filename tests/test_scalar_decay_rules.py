@@ -10,7 +10,7 @@ from recat_rl.ops.decay_scan import decay_scan_chunked, decay_scan_step
 from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
 from recat_rl.ops.ssd import ssd_chunked, ssd_step
 
-B, H, P, N = 3, 2, 4, 6
+B, H, P, N, S = 3, 2, 4, 8, 2
 
 
 def ssd_inputs(T, dtype, batch=B):
@@ -26,24 +26,31 @@ def ssd_inputs(T, dtype, batch=B):
 
 def mamba3_inputs(T, dtype, batch=B):
     d = ssd_inputs(T, dtype, batch)
-    d["lam"] = torch.rand(batch, T, H, dtype=dtype)
-    d["theta"] = torch.randn(batch, T, H, N // 2, dtype=dtype)
+    d["A"] = -torch.rand(batch, T, H, dtype=dtype) - 0.1  # per token
+    d["trap"] = torch.randn(batch, T, H, dtype=dtype)
+    d["angles"] = torch.randn(batch, T, H, S, dtype=dtype)
     return d
 
 
 def kernel_loop(step_kernel, d, state, reset):
-    """Loop ``step_kernel`` over time; ``A`` and ``D`` have no time axis."""
-    timed = {k: v for k, v in d.items() if k not in ("A", "D")}
+    """Loop ``step_kernel`` over time; ``D`` (and SSD's ``A``) have no time axis."""
+    fixed = {k: v for k, v in d.items() if k == "D" or (k == "A" and v.dim() == 1)}
+    timed = {k: v for k, v in d.items() if k not in fixed}
 
     def step(x_t, s):
-        return step_kernel(**x_t, A=d["A"], D=d["D"], state=s)
+        return step_kernel(**x_t, **fixed, state=s)
 
     return step_loop(step, timed, state, reset)
 
 
 def random_mamba3_state(dtype, batch=B):
-    z = Mamba3State.zeros(batch, H, P, N, dtype=dtype)
+    z = Mamba3State.zeros(batch, H, P, N, S, dtype=dtype)
     return Mamba3State(*(torch.randn_like(t) for t in z))
+
+
+def angle_gap(a, b):
+    """Largest difference of two angles modulo 2 pi (both wrapped, so a 2 pi jump is no error)."""
+    return float((torch.remainder(a - b + torch.pi, 2 * torch.pi) - torch.pi).abs().max())
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 2e-3)])
@@ -63,8 +70,10 @@ def test_chunked_equals_step_loop(dtype, tol, T, batch, with_reset):
     y, s = mamba3_chunked(**d, state=s0, reset=reset)
     y_loop, s_loop = kernel_loop(mamba3_step, d, s0, reset)
     assert rel_rms(y, y_loop) <= tol
-    for a, b in zip(s, s_loop, strict=True):
-        assert rel_rms(torch.cos(a), torch.cos(b)) <= tol  # angles agree modulo 2 pi
+    assert all(a.dtype == b.dtype == dtype for a, b in zip(s, s_loop, strict=True))
+    for name in ("ssm", "prev_b", "prev_x"):
+        assert rel_rms(getattr(s, name), getattr(s_loop, name)) <= tol, name
+    assert angle_gap(s.angle, s_loop.angle) <= tol
 
 
 @pytest.mark.parametrize("rule", ["ssd", "mamba3"])
@@ -85,7 +94,7 @@ def test_reset_equals_fresh_start(rule):
             mamba3_chunked,
         )
     y, _ = f(**d, state=s0, reset=reset)
-    tail = {k: (v if k in ("A", "D") else v[:, t0:]) for k, v in d.items()}
+    tail = {k: (v if k == "D" or v.dim() == 1 else v[:, t0:]) for k, v in d.items()}
     y_fresh, _ = f(**tail)
     torch.testing.assert_close(y[:, t0:], y_fresh)
     assert not torch.allclose(y[:, t0:], f(**d, state=s0)[0][:, t0:])  # the reset mattered
@@ -106,9 +115,9 @@ def test_gradcheck_chunked_kernels():
     d = {k: v.requires_grad_() for k, v in mamba3_inputs(T, torch.float64, b).items()}
     s0 = tuple(t.requires_grad_() for t in random_mamba3_state(torch.float64, b))
 
-    def f_m3(x, dt, A, B_, C, D, lam, theta, *s):
+    def f_m3(x, dt, A, B_, C, D, trap, angles, *s):
         y, st = mamba3_chunked(
-            x, dt, A, B_, C, lam, theta, D=D, state=Mamba3State(*s), reset=reset, chunk_size=4
+            x, dt, A, B_, C, trap, angles, D=D, state=Mamba3State(*s), reset=reset, chunk_size=4
         )
         return y, st.ssm
 
@@ -145,7 +154,9 @@ def test_bad_input_names_the_argument():
             q[:, 0], q[:, 0], torch.randn(2, H, P), torch.zeros(2, H), torch.zeros(2, H, P)
         )
     m = mamba3_inputs(5, torch.float32)
-    with pytest.raises(ValueError, match="theta"):
-        mamba3_chunked(**{**m, "theta": m["theta"][..., :1]})
+    with pytest.raises(ValueError, match=r"angles: expected 1 <= S <= N/2"):
+        mamba3_chunked(**{**m, "angles": torch.zeros(B, 5, H, N // 2 + 1)})
+    with pytest.raises(ValueError, match="A"):
+        mamba3_chunked(**{**m, "A": m["A"][0, 0]})  # per token, not per head
     with pytest.raises(ValueError, match="state: expected a Mamba3State"):
         mamba3_chunked(**m, state=torch.zeros(B, H, P, N))

@@ -1,15 +1,31 @@
-"""The Mamba-3 (SISO) mixer (Lahoti et al. 2026) around the Mamba-3 kernel.
+"""The Mamba-3 (SISO) mixer, as the official module (state-spaces/mamba ``modules/mamba3.py``).
 
-Layer: ``in_proj(x) -> [z, x, B, C, dt, lam, theta]``; no short conv; ``B`` and ``C`` are
-RMS-normalised (QK-norm style) and get a learned per-head bias (initialised to 1);
-``dt = softplus(dt + dt_bias)``, ``lam = sigmoid(.)`` (trapezoid gate), ``theta`` the
-data-dependent rotation rate; the exponential-trapezoidal scan (:mod:`recat_rl.ops.mamba3`) with
-the ``D`` skip; ``GatedRMSNorm(y, z)``; ``out_proj``. MIMO is not implemented.
-State: ``"ssm" [H, P, N]``, ``"angle" [H, N/2]``, ``"prev_b" [H, N]``, ``"prev_x" [H, P]``.
+The ``mamba3`` rule is the published one; the earlier variant of this project (one constant
+``A`` per head, rotation angles per head, an unbounded angle, B/C norm eps 1e-6, a gated RMS
+norm on the output) is not kept: nothing depends on it, and two forms under one name would make
+results ambiguous. Layer, for ``H = d_inner / head_dim`` heads and ``S = num_rope_angles``::
+
+    in_proj(x) -> [z, x, B, C, dd_dt, dd_A, trap, angles]    (d_inner, d_inner, N, N, H, H, H, S)
+    dt = softplus(dd_dt + dt_bias)
+    A  = -max(heavy_tail(dd_A), A_floor),  heavy_tail(u) = 1 + u (u >= 0), 1 / (1 - u) (u < 0)
+    B  = RMSNorm(B) + B_bias,  C = RMSNorm(C) + C_bias      (eps 1e-5; B, C shared by the heads,
+                                                              biases per head, initialised to 1)
+    y  = Mamba3Scan(x, dt, A, B, C, trap, angles, D)        (:mod:`recat_rl.ops.mamba3`)
+    out = out_proj(y * silu(z))
+
+``dt`` and ``A`` are computed in float32 (float64 for float64 input), as the official casts them.
+``angles`` (the rotation rates) are shared by all heads; ``S = floor(rope_fraction * N / 2)``
+pairs of channels rotate (``rope_fraction = 0.5``: ``N/4`` pairs, the official default), bounded
+by ``pi tanh(.)`` in the kernel. No short conv, no output norm (the official defaults
+``is_outproj_norm=False``, SISO). MIMO is not implemented.
+State: ``"ssm" [H, P, N]``, ``"angle" [H, S]``, ``"prev_b" [H, N]``, ``"prev_x" [H, P]``, all
+float32 (float64 for float64 input) whatever the input dtype.
 
 Examples:
     >>> import torch
     >>> mixer = Mamba3(d_model=32, d_state=16, head_dim=16)
+    >>> mixer.num_rope_angles
+    4
     >>> x = torch.randn(2, 10, 32)
     >>> y, state = mixer(x)
     >>> y_last, _ = mixer.step(x[:, -1], mixer(x[:, :-1])[1])
@@ -26,8 +42,36 @@ from torch import nn
 
 from recat_rl.nn.mamba2 import head_multiples, init_dt_bias, inner_width
 from recat_rl.nn.mixer import Mixer, StateShapes
-from recat_rl.nn.norm import GatedRMSNorm
 from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
+from recat_rl.ops.precision import compute_dtype
+
+BC_NORM_EPS = 1e-5  # the official module's B/C RMSNorm eps
+
+
+def heavy_tail(u: torch.Tensor) -> torch.Tensor:
+    """``1 + u`` for ``u >= 0``, ``1 / (1 - u)`` for ``u < 0``: positive, C^1 at 0.
+
+    Examples:
+        >>> heavy_tail(torch.tensor([-1.0, 0.0, 2.0])).tolist()
+        [0.5, 1.0, 3.0]
+    """
+    return u.clamp(min=0) + torch.reciprocal(1 - u.clamp(max=0))
+
+
+def rope_angles(d_state: int, rope_fraction: float) -> int:
+    """Number of rotation angles: ``floor(rope_fraction * d_state)`` rounded down to even, / 2."""
+    if rope_fraction not in (0.5, 1.0):
+        raise ValueError(
+            f"rope_fraction: expected 0.5 or 1.0 (as the official), got {rope_fraction}"
+        )
+    rotated = int(d_state * rope_fraction)
+    n = (rotated - rotated % 2) // 2
+    if n < 1:
+        raise ValueError(
+            f"d_state: expected at least {int(2 / rope_fraction)} for one rotation pair at "
+            f"rope_fraction={rope_fraction}, got {d_state}"
+        )
+    return n
 
 
 class Mamba3(Mixer):
@@ -44,24 +88,30 @@ class Mamba3(Mixer):
         head_dim: int = 64,
         d_inner: int | None = None,
         expand: int = 2,
+        rope_fraction: float = 0.5,
+        A_floor: float = 1e-4,
+        dt_min: float = 1e-3,
+        dt_max: float = 0.1,
         chunk_size: int = 64,
         bias: bool = False,
     ) -> None:
         super().__init__(d_model)
         d_inner = inner_width(d_model, d_inner, expand, head_dim)
-        if d_state % 2:
-            raise ValueError(f"d_state: expected an even number (rotation pairs), got {d_state}")
+        if d_state < 1 or d_state % 2:
+            raise ValueError(f"d_state: expected a positive even number, got {d_state}")
+        if A_floor <= 0:
+            raise ValueError(f"A_floor: expected > 0, got {A_floor}")
         self.d_state, self.head_dim, self.d_inner = d_state, head_dim, d_inner
-        self.n_heads, self.chunk_size = d_inner // head_dim, chunk_size
+        self.n_heads, self.chunk_size, self.A_floor = d_inner // head_dim, chunk_size, A_floor
+        self.num_rope_angles = rope_angles(d_state, rope_fraction)
         H, N = self.n_heads, d_state
-        self._sizes = [d_inner, d_inner, N, N, H, H, H * N // 2]
+        self._sizes = [d_inner, d_inner, N, N, H, H, H, self.num_rope_angles]
         self.in_proj = nn.Linear(d_model, sum(self._sizes), bias=bias)
-        self.b_norm, self.c_norm = nn.RMSNorm(N, eps=1e-6), nn.RMSNorm(N, eps=1e-6)
-        self.b_bias, self.c_bias = nn.Parameter(torch.ones(H, N)), nn.Parameter(torch.ones(H, N))
-        self.dt_bias = nn.Parameter(init_dt_bias(H))
-        self.A_log = nn.Parameter(torch.log(torch.empty(H).uniform_(1, 16)))
+        self.B_norm = nn.RMSNorm(N, eps=BC_NORM_EPS)
+        self.C_norm = nn.RMSNorm(N, eps=BC_NORM_EPS)
+        self.B_bias, self.C_bias = nn.Parameter(torch.ones(H, N)), nn.Parameter(torch.ones(H, N))
+        self.dt_bias = nn.Parameter(init_dt_bias(H, dt_min, dt_max))
         self.D = nn.Parameter(torch.ones(H))
-        self.norm = GatedRMSNorm(d_inner)
         self.out_proj = nn.Linear(d_inner, d_model, bias=bias)
 
     @classmethod
@@ -70,41 +120,43 @@ class Mamba3(Mixer):
         return head_multiples(d_model, options.get("head_dim", 64))
 
     def state_shapes(self) -> StateShapes:
-        H, P, N = self.n_heads, self.head_dim, self.d_state
+        H, P, N, S = self.n_heads, self.head_dim, self.d_state, self.num_rope_angles
         return {
             "ssm": ((H, P, N), None),
-            "angle": ((H, N // 2), None),
+            "angle": ((H, S), None),
             "prev_b": ((H, N), None),
             "prev_x": ((H, P), None),
         }
 
     def _inputs(self, x: torch.Tensor):
-        z, xs, B, C, dt, lam, theta = torch.split(self.in_proj(x), self._sizes, dim=-1)
-        lead, H = x.shape[:-1], self.n_heads
-        B = self.b_norm(B).unsqueeze(-2) + self.b_bias  # [.., H, N]
-        C = self.c_norm(C).unsqueeze(-2) + self.c_bias
+        z, xs, B, C, dd_dt, dd_A, trap, angles = torch.split(self.in_proj(x), self._sizes, -1)
+        lead, H, ct = x.shape[:-1], self.n_heads, compute_dtype(x)
         kernel_in = dict(
             x=xs.reshape(*lead, H, self.head_dim),
-            dt=F.softplus(dt + self.dt_bias),
-            A=-self.A_log.exp(),
-            B=B,
-            C=C,
-            lam=torch.sigmoid(lam),
-            theta=theta.reshape(*lead, H, self.d_state // 2),
+            dt=F.softplus(dd_dt.to(ct) + self.dt_bias.to(ct)),
+            A=-heavy_tail(dd_A.to(ct)).clamp(min=self.A_floor),
+            B=self.B_norm(B).unsqueeze(-2) + self.B_bias,  # [.., H, N]
+            C=self.C_norm(C).unsqueeze(-2) + self.C_bias,
+            trap=trap,
+            angles=angles.unsqueeze(-2).expand(*lead, H, self.num_rope_angles),
         )
         return z, kernel_in
 
-    def _new_state(self, s: Mamba3State, like: TensorDict) -> TensorDict:
-        return TensorDict(s._asdict(), batch_size=like.batch_size).to(like["ssm"].dtype)
+    def _out(self, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.out_proj(y.flatten(-2) * F.silu(z))
+
+    @staticmethod
+    def _state(state: TensorDict) -> Mamba3State:
+        return Mamba3State(*(state[k] for k in Mamba3State._fields))
 
     def _forward(self, x, state, reset):
         z, kin = self._inputs(x)
-        s0 = Mamba3State(state["ssm"], state["angle"], state["prev_b"], state["prev_x"])
-        y, s = mamba3_chunked(**kin, D=self.D, state=s0, reset=reset, chunk_size=self.chunk_size)
-        return self.out_proj(self.norm(y.flatten(-2).to(x.dtype), z)), self._new_state(s, state)
+        y, s = mamba3_chunked(
+            **kin, D=self.D, state=self._state(state), reset=reset, chunk_size=self.chunk_size
+        )
+        return self._out(y, z), TensorDict(s._asdict(), batch_size=state.batch_size)
 
     def _step(self, x, state):
         z, kin = self._inputs(x)
-        s0 = Mamba3State(state["ssm"], state["angle"], state["prev_b"], state["prev_x"])
-        y, s = mamba3_step(**kin, state=s0, D=self.D)
-        return self.out_proj(self.norm(y.flatten(-2).to(x.dtype), z)), self._new_state(s, state)
+        y, s = mamba3_step(**kin, state=self._state(state), D=self.D)
+        return self._out(y, z), TensorDict(s._asdict(), batch_size=state.batch_size)

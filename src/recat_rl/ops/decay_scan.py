@@ -17,7 +17,11 @@ The chunked form splits time into chunks of ``L`` steps (SSD, Dao & Gu 2024):
   ``y_i += exp(G_i) h_{c-1} q_i``.
 
 Resets never enter the exponents: a pair ``(i, j)`` only interacts when both lie in the same
-episode (``segment_ids``), so masked entries are exactly zero and gradients stay finite.
+episode (``segment_ids``), so masked entries are exactly zero (``where``, never a product with a
+0/1 mask) and gradients stay finite. Non-finite inputs are handled as in
+:mod:`recat_rl.ops.nonfinite`: a bad step spoils only its own episode from that step on.
+The state is float32 (float64 for float64 input), the output in the dtype of ``v``
+(:mod:`recat_rl.ops.precision`).
 
 Examples:
     >>> import torch
@@ -39,11 +43,8 @@ import torch
 import torch.nn.functional as F
 
 from recat_rl.ops._checks import check_reset, check_shape, segment_ids
-
-
-def compute_dtype(*tensors: torch.Tensor) -> torch.dtype:
-    """float64 if any input is float64, else float32 (states accumulate in at least float32)."""
-    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
+from recat_rl.ops.nonfinite import FiniteInputs
+from recat_rl.ops.precision import compute_dtype
 
 
 def _check(q, k, v, log_a, state, time_axis: bool) -> tuple[int, ...]:
@@ -62,13 +63,17 @@ def _check(q, k, v, log_a, state, time_axis: bool) -> tuple[int, ...]:
 def decay_scan_step(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, log_a: torch.Tensor, state: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One step: ``q, k [B,H,N]``, ``v [B,H,P]``, ``log_a [B,H]``, ``state [B,H,P,N]``."""
+    """One step: ``q, k [B,H,N]``, ``v [B,H,P]``, ``log_a [B,H]``, ``state [B,H,P,N]``.
+
+    Returns ``y [B,H,P]`` in the dtype of ``v`` and the new state in float32 (float64 if an input
+    or the state is float64).
+    """
     _check(q, k, v, log_a, state, time_axis=False)
-    dt = compute_dtype(q, state)
-    q, k, v, log_a = (t.to(dt) for t in (q, k, v, log_a))
-    h = state.to(dt) * log_a.exp()[..., None, None] + v.unsqueeze(-1) * k.unsqueeze(-2)
+    dt = compute_dtype(q, k, v, log_a, state)
+    q, k, v_, log_a = (t.to(dt) for t in (q, k, v, log_a))
+    h = state.to(dt) * log_a.exp()[..., None, None] + v_.unsqueeze(-1) * k.unsqueeze(-2)
     y = torch.einsum("bhpn,bhn->bhp", h, q)
-    return y, h.to(state.dtype)
+    return y.to(v.dtype), h
 
 
 def decay_scan_chunked(
@@ -83,16 +88,36 @@ def decay_scan_chunked(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Whole sequence: ``q, k [B,T,H,N]``, ``v [B,T,H,P]``, ``log_a [B,T,H]``, ``reset [B,T]``.
 
-    Returns ``y [B,T,H,P]`` (input dtype) and the final state ``[B,H,P,N]`` (float32 or float64).
+    Returns ``y [B,T,H,P]`` (dtype of ``v``) and the final state ``[B,H,P,N]`` (float32 or
+    float64). Non-finite inputs spoil only their own episode from their step on.
     """
-    Bsz, T, H = _check(q, k, v, log_a, state, time_axis=True)
+    Bsz, T, _ = _check(q, k, v, log_a, state, time_axis=True)
     check_reset(reset, Bsz, T)
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected >= 1, got {chunk_size}")
-    out_dtype, dt = v.dtype, compute_dtype(q, k, v, log_a)
+    fin = FiniteInputs((q, k, v, log_a), None if state is None else (state,), reset)
+    state = None if state is None else fin.states[0]
+    y, h = decay_scan_finite(*fin.inputs, state=state, reset=reset, chunk_size=chunk_size)
+    y, h = fin.finish(y, h)
+    return y.to(v.dtype), h
+
+
+def decay_scan_finite(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    log_a: torch.Tensor,
+    *,
+    state: torch.Tensor | None,
+    reset: torch.Tensor | None,
+    chunk_size: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`decay_scan_chunked` on checked, finite inputs; ``y`` and the state in the compute
+    dtype (float32 or float64)."""
+    Bsz, T, H = q.shape[:3]
+    dt = compute_dtype(q, k, v, log_a, *(() if state is None else (state,)))
     N, P = q.shape[-1], v.shape[-1]
-    if state is None:
-        state = q.new_zeros(Bsz, H, P, N, dtype=dt)
+    h = q.new_zeros(Bsz, H, P, N, dtype=dt) if state is None else state.to(dt)
     seg = segment_ids(reset, Bsz, T, q.device)
 
     L = min(chunk_size, T)
@@ -109,10 +134,10 @@ def decay_scan_chunked(
 
     # intra-chunk: decayed, causal, same-episode attention
     causal = torch.ones(L, L, dtype=torch.bool, device=q.device).tril()
-    same = (seg.unsqueeze(-1) == seg.unsqueeze(-2)) & causal  # [B,c,L(i),L(j)]
+    same = ((seg.unsqueeze(-1) == seg.unsqueeze(-2)) & causal).unsqueeze(2)  # [B,c,1,i,j]
     diff = G.transpose(2, 3).unsqueeze(-1) - G.transpose(2, 3).unsqueeze(-2)  # [B,c,H,i,j]
-    decay = diff.masked_fill(~same.unsqueeze(2), float("-inf")).exp()
-    scores = torch.einsum("bcihn,bcjhn->bchij", q, k) * decay
+    decay = diff.masked_fill(~same, float("-inf")).exp()
+    scores = torch.einsum("bcihn,bcjhn->bchij", q, k) * decay  # finite inputs: exact zeros
     y = torch.einsum("bchij,bcjhp->bcihp", scores, v)
 
     # each chunk's own contribution to the state at its last step
@@ -123,16 +148,14 @@ def decay_scan_chunked(
 
     # pass states across chunks; seg_in: the episode of the state entering each chunk
     seg_in = torch.cat([seg.new_zeros(Bsz, 1), seg[:, :-1, -1]], dim=1)  # [B,c]
-    keep_in = seg == seg_in.unsqueeze(-1)  # [B,c,L] the entering state still counts at i
-    carry = keep_in[:, :, -1, None] * G_last.squeeze(2).exp()  # [B,c,H]
-    h = state.to(dt)
+    keep_in = (seg == seg_in.unsqueeze(-1)).unsqueeze(-1)  # [B,c,L,1] the entering state counts
+    carry = G_last.squeeze(2).masked_fill(~keep_in[:, :, -1], float("-inf")).exp()  # [B,c,H]
     h_in = []
     for c in range(nc):
         h_in.append(h)
         h = carry[:, c, :, None, None] * h + S[:, c]
     h_in = torch.stack(h_in, 1)  # [B,c,H,P,N]
-    w_in = G.exp() * keep_in.unsqueeze(-1)  # [B,c,L,H]
+    w_in = G.masked_fill(~keep_in, float("-inf")).exp()  # [B,c,L,H]
     y = y + torch.einsum("bcihn,bchpn->bcihp", q, h_in) * w_in.unsqueeze(-1)
 
-    y = y.reshape(Bsz, nc * L, H, P)[:, :T]
-    return y.to(out_dtype), h
+    return y.reshape(Bsz, nc * L, H, P)[:, :T], h

@@ -28,7 +28,10 @@ and only this last ``K x K`` recurrence runs sequentially over chunks. Every exp
 difference ``G_t - G_j`` with ``t >= j`` (or ``G_t`` itself), so nothing overflows. Resets are
 handled with episode masks instead of ``-inf`` decays: a pair ``(t, j)`` interacts only if both
 lie in the same episode, and ``S_0`` reaches ``t`` only if no reset lies between the chunk start
-and ``t``. All sums stay finite, and so do the gradients.
+and ``t``. All sums stay finite, and so do the gradients. Non-finite inputs are handled as in
+:mod:`recat_rl.ops.nonfinite` (a bad step spoils only its own episode from that step on). The
+state is float32 (float64 for float64 input), ``o`` in the dtype of ``q``
+(:mod:`recat_rl.ops.precision`).
 
 Examples:
     >>> import torch
@@ -54,11 +57,8 @@ import torch
 import torch.nn.functional as F
 
 from recat_rl.ops._checks import check_reset, check_shape, segment_ids
-
-
-def compute_dtype(x: torch.Tensor) -> torch.dtype:
-    """States accumulate in float32, or in float64 when the inputs are float64."""
-    return torch.float64 if x.dtype == torch.float64 else torch.float32
+from recat_rl.ops.nonfinite import FiniteInputs
+from recat_rl.ops.precision import compute_dtype
 
 
 def to_chunks(x: torch.Tensor, chunk_size: int, dtype: torch.dtype) -> torch.Tensor:
@@ -180,10 +180,12 @@ def gated_delta_rule_chunked(
     V = v.shape[-1]
     check_reset(reset, B, T)
     check_chunk_size(chunk_size)
-    dtype, ct = q.dtype, compute_dtype(q)
+    dtype = q.dtype
+    ct = compute_dtype(q, k, v, log_alpha, beta, *(() if state is None else (state,)))
     scale = K**-0.5 if scale is None else scale
-    S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else state.to(ct)
-    q, k, v, la, b = (to_chunks(x, chunk_size, ct) for x in (q, k, v, log_alpha, beta))
+    fin = FiniteInputs((q, k, v, log_alpha, beta), None if state is None else (state,), reset)
+    S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else fin.states[0].to(ct)
+    q, k, v, la, b = (to_chunks(x, chunk_size, ct) for x in fin.inputs)
     m = EpisodeMasks(reset, B, T, chunk_size, q.device)
 
     G = la.cumsum(-1)  # [B, H, N, C]
@@ -198,7 +200,8 @@ def gated_delta_rule_chunked(
     eye = torch.eye(K, dtype=ct, device=q.device)
     M = masked_exp(G[..., -1], m.through)[..., None, None] * eye - Kd.transpose(-1, -2) @ W
     o, S = pass_states(S, QW, P @ U0, M, Kd.transpose(-1, -2) @ U0, scale)
-    return from_chunks(o, T, dtype), S
+    o, S = fin.finish(from_chunks(o, T, ct), S)
+    return o.to(dtype), S
 
 
 def gated_delta_rule_step(
@@ -219,7 +222,7 @@ def gated_delta_rule_step(
     """
     _check_args(q, k, v, log_alpha, beta, state, ("B",))
     K = q.shape[-1]
-    dtype, ct = q.dtype, compute_dtype(q)
+    dtype, ct = q.dtype, compute_dtype(q, k, v, log_alpha, beta, state)
     scale = K**-0.5 if scale is None else scale
     q, k, v, la, b = (x.to(ct) for x in (q, k, v, log_alpha, beta))
     S = la.exp()[..., None, None] * state.to(ct)

@@ -27,7 +27,8 @@ matmul below it, split at the step ``r`` before the block:
 ``Gam_t - Gam_j = (Gam_t - Gam_r) + (Gam_r - Gam_j)``. Every exponent is a difference
 ``Gam_i - Gam_j`` with ``i >= j``, never ``exp(-Gam)`` alone, so nothing overflows however strong
 the decay (the decay must be ``<= 0``). Resets use the same episode masks as the gated delta rule,
-so sums and gradients stay finite.
+so sums and gradients stay finite; non-finite inputs are handled as there
+(:mod:`recat_rl.ops.nonfinite`), and so are the dtypes (:mod:`recat_rl.ops.precision`).
 
 Examples:
     >>> import torch
@@ -55,13 +56,14 @@ from recat_rl.ops._checks import check_reset, check_shape
 from recat_rl.ops.gated_delta_rule import (
     EpisodeMasks,
     check_chunk_size,
-    compute_dtype,
     from_chunks,
     masked_exp,
     pass_states,
     solve_unit_lower,
     to_chunks,
 )
+from recat_rl.ops.nonfinite import FiniteInputs
+from recat_rl.ops.precision import compute_dtype
 
 SUB_BLOCK = 8  # rows per block of decayed_scores
 
@@ -104,7 +106,8 @@ def decayed_scores(
             r = G[..., i0 - 1 : i0, :]
             left = xi * torch.exp(Gi - r)
             right = k[..., :i0, :] * torch.exp(r - G[..., :i0, :])
-            parts.insert(0, (left @ right.transpose(-1, -2)) * pair[..., i0:i1, :i0])
+            below = left @ right.transpose(-1, -2)
+            parts.insert(0, torch.where(pair[..., i0:i1, :i0], below, below.new_zeros(())))
         rows.append(torch.cat(parts, dim=-1))
     return torch.cat(rows, dim=-2)
 
@@ -144,10 +147,13 @@ def gated_delta_rule2_chunked(
     V = v.shape[-1]
     check_reset(reset, B, T)
     check_chunk_size(chunk_size)
-    dtype, ct = q.dtype, compute_dtype(q)
+    dtype = q.dtype
+    inputs = (q, k, v, log_decay, erase, write)
+    ct = compute_dtype(*inputs, *(() if state is None else (state,)))
     scale = K**-0.5 if scale is None else scale
-    S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else state.to(ct)
-    q, k, v, g, b, w = (to_chunks(x, chunk_size, ct) for x in (q, k, v, log_decay, erase, write))
+    fin = FiniteInputs(inputs, None if state is None else (state,), reset)
+    S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else fin.states[0].to(ct)
+    q, k, v, g, b, w = (to_chunks(x, chunk_size, ct) for x in fin.inputs)
     m = EpisodeMasks(reset, B, T, chunk_size, q.device)
 
     G = g.cumsum(-2)  # [B, H, N, C, K]
@@ -161,7 +167,8 @@ def gated_delta_rule2_chunked(
     through = masked_exp(G[..., -1, :], m.through.unsqueeze(-1))  # [B, H, N, K]
     M = torch.diag_embed(through) - Kd.transpose(-1, -2) @ W
     o, S = pass_states(S, QW, P @ U0, M, Kd.transpose(-1, -2) @ U0, scale)
-    return from_chunks(o, T, dtype), S
+    o, S = fin.finish(from_chunks(o, T, ct), S)
+    return o.to(dtype), S
 
 
 def gated_delta_rule2_step(
@@ -182,7 +189,7 @@ def gated_delta_rule2_step(
     ``q``, ``k`` L2-normalized.
     """
     _check_args(q, k, v, log_decay, erase, write, state, ("B",))
-    dtype, ct = q.dtype, compute_dtype(q)
+    dtype, ct = q.dtype, compute_dtype(q, k, v, log_decay, erase, write, state)
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     q, k, v, g, b, w = (x.to(ct) for x in (q, k, v, log_decay, erase, write))
     S = g.exp().unsqueeze(-1) * state.to(ct)

@@ -1,31 +1,51 @@
-"""Mamba-3 (SISO) update rule, chunked and single-step (Lahoti et al. 2026).
+"""Mamba-3 (SISO) update rule as in the official module, chunked and single-step.
 
-Exponential-trapezoidal discretization with a complex state realised by rotating ``B`` and ``C``
-by a data-dependent cumulative angle (the RoPE trick: the state stays real). Per row and head::
+This is the rule of ``state-spaces/mamba``'s ``mamba_ssm/modules/mamba3.py`` (Lahoti et al.
+2026) with its SISO kernel: exponential-trapezoidal discretization, a per-token data-dependent
+decay and a complex state realised by rotating ``B`` and ``C`` (the RoPE trick: the state stays
+real). The inputs are the official kernel's (pre-activation ``trap`` and ``angles``), so a fast
+kernel takes them unchanged. Per row and head, with ``S <= N/2`` rotated channel pairs::
 
-    phi_t   = phi_{t-1} + dt_t theta_t                       (angles, N/2 per head)
-    B~_t    = R(phi_t) B_t,   C~_t = R(phi_t) C_t            (rotate channel pairs)
-    alpha_t = exp(dt_t A),    gamma_t = lam_t dt_t,   beta_t = (1 - lam_t) dt_t alpha_t
-    h_t     = alpha_t h_{t-1} + gamma_t x_t B~_t^T + beta_t x_{t-1} B~_{t-1}^T
+    theta_t = pi tanh(angles_t)                             (bounded rate, S angles)
+    phi_t   = (phi_{t-1} + dt_t theta_t) mod 2 pi           (cumulative angle)
+    B~_t    = R(phi_t) B_t,   C~_t = R(phi_t) C_t           (pairs (2i, 2i+1), i < S, rotated)
+    lam_t   = sigmoid(trap_t)                               (trapezoid gate)
+    alpha_t = exp(A_t dt_t),  gamma_t = lam_t dt_t,  beta_t = (1 - lam_t) dt_t alpha_t
+    h_t     = alpha_t h_{t-1} + beta_t x_{t-1} B~_{t-1}^T + gamma_t x_t B~_t^T
     y_t     = h_t C~_t + D x_t
 
-``lam in [0, 1]`` is the trapezoid gate (``lam = 1``: exponential Euler, Mamba-2's rule).
-Since ``C~_t . B~_s = C_t^T R(phi_s - phi_t) B_s``, only relative angles matter.
+``A_t < 0`` is per token (the official ``-max(heavy_tail(dd_A), A_floor)``, computed by the
+mixer), ``dt_t > 0``; ``B``, ``C`` come normalised and with their bias added. Only relative
+angles reach ``y``: ``C~_t . B~_s = C_t^T R(phi_s - phi_t) B_s``.
 
 The carried state is :class:`Mamba3State`: the ssm state, the cumulative angle and the previous
 step's rotated ``B~`` and ``x`` (the trapezoid's left end). A reset zeroes all four.
-The chunked form runs two scalar-decay scans (:mod:`recat_rl.ops.decay_scan`) with shared decay,
-one for the ``gamma`` writes and one for the shifted ``beta`` writes, and sums them.
+
+The chunked form is one scalar-decay scan (:mod:`recat_rl.ops.decay_scan`). With
+``s_t = (1 - lam_{t+1}) dt_{t+1}`` (0 at the last step and before a reset), ``h'_t = h_t + s_t
+x_t B~_t^T`` obeys ``h'_t = alpha_t h'_{t-1} + (gamma_t + s_t) x_t B~_t^T``, so
+``y_t = h'_t C~_t - s_t (C_t . B_t) x_t + D x_t``, and the scan starts from
+``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. The cumulative angle is summed in float64 and
+reduced mod 2 pi before the rotation, so that its float32 error stays at one rounding whatever
+the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096). The state and the angle
+are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
+(:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
 
 Examples:
     >>> import torch
-    >>> Bsz, T, H, P, N = 2, 9, 3, 4, 8
-    >>> x, dt, lam = torch.randn(Bsz, T, H, P), torch.rand(Bsz, T, H), torch.rand(Bsz, T, H)
+    >>> Bsz, T, H, P, N, S = 2, 9, 3, 4, 8, 2
+    >>> x, dt = torch.randn(Bsz, T, H, P), torch.rand(Bsz, T, H)
+    >>> A, trap = -torch.rand(Bsz, T, H), torch.randn(Bsz, T, H)
     >>> B, C = torch.randn(Bsz, T, H, N), torch.randn(Bsz, T, H, N)
-    >>> theta, A = torch.randn(Bsz, T, H, N // 2), -torch.rand(H)
-    >>> y, s = mamba3_chunked(x, dt, A, B, C, lam, theta)
+    >>> angles = torch.randn(Bsz, T, H, S)
+    >>> y, s = mamba3_chunked(x, dt, A, B, C, trap, angles)
     >>> y.shape, s.ssm.shape, s.angle.shape
-    (torch.Size([2, 9, 3, 4]), torch.Size([2, 3, 4, 8]), torch.Size([2, 3, 4]))
+    (torch.Size([2, 9, 3, 4]), torch.Size([2, 3, 4, 8]), torch.Size([2, 3, 2]))
+    >>> s1 = Mamba3State.zeros(Bsz, H, P, N, S)
+    >>> for t in range(T):
+    ...     y1, s1 = mamba3_step(*(z[:, t] for z in (x, dt, A, B, C, trap, angles)), s1)
+    >>> torch.allclose(y1, y[:, -1], atol=1e-5), torch.allclose(s1.ssm, s.ssm, atol=1e-5)
+    (True, True)
 """
 
 from __future__ import annotations
@@ -36,11 +56,18 @@ from typing import NamedTuple
 import torch
 
 from recat_rl.ops._checks import check_reset, check_shape
-from recat_rl.ops.decay_scan import compute_dtype, decay_scan_chunked
+from recat_rl.ops.decay_scan import decay_scan_finite
+from recat_rl.ops.nonfinite import FiniteInputs
+from recat_rl.ops.precision import compute_dtype
+
+TWO_PI = 2 * math.pi
 
 
 class Mamba3State(NamedTuple):
-    """``ssm [B,H,P,N]``, ``angle [B,H,N/2]``, ``prev_b [B,H,N]`` (rotated), ``prev_x [B,H,P]``."""
+    """``ssm [B,H,P,N]``, ``angle [B,H,S]``, ``prev_b [B,H,N]`` (rotated), ``prev_x [B,H,P]``.
+
+    The official module's ``(ssm_state, angle_dt_state, k_state, v_state)``, same layouts.
+    """
 
     ssm: torch.Tensor
     angle: torch.Tensor
@@ -48,59 +75,58 @@ class Mamba3State(NamedTuple):
     prev_x: torch.Tensor
 
     @classmethod
-    def zeros(cls, batch: int, heads: int, head_dim: int, d_state: int, **kw) -> Mamba3State:
+    def zeros(
+        cls, batch: int, heads: int, head_dim: int, d_state: int, num_angles: int, **kw
+    ) -> Mamba3State:
+        """The zero (fresh) state; ``kw`` go to ``torch.zeros`` (``dtype``, ``device``)."""
         z = torch.zeros
         return cls(
             z(batch, heads, head_dim, d_state, **kw),
-            z(batch, heads, d_state // 2, **kw),
+            z(batch, heads, num_angles, **kw),
             z(batch, heads, d_state, **kw),
             z(batch, heads, head_dim, **kw),
         )
 
 
 def rotate_pairs(u: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rotate channel pairs ``(u[..., 2i], u[..., 2i+1])`` by ``angle[..., i]``."""
-    u1, u2 = u[..., 0::2], u[..., 1::2]
+    """Rotate ``(u[..., 2i], u[..., 2i+1])`` by ``angle[..., i]`` for ``i < S``; the channels
+    from ``2S`` on are returned unchanged (``angle [..., S]``, ``S <= N/2``)."""
+    r = 2 * angle.shape[-1]
+    u1, u2 = u[..., 0:r:2], u[..., 1:r:2]
     cos, sin = angle.cos(), angle.sin()
-    return torch.stack([u1 * cos - u2 * sin, u1 * sin + u2 * cos], dim=-1).flatten(-2)
+    rotated = torch.stack([u1 * cos - u2 * sin, u1 * sin + u2 * cos], dim=-1).flatten(-2)
+    return torch.cat([rotated, u[..., r:]], dim=-1)
 
 
-def _check(x, dt, A, B, C, lam, theta, D, state, time_axis):
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """``angle mod 2 pi`` in ``[0, 2 pi)``, as the official kernels store it."""
+    return angle - TWO_PI * torch.floor(angle / TWO_PI)
+
+
+def _check(x, dt, A, B, C, trap, angles, D, state, time_axis):
     lead = ("B", "T") if time_axis else ("B",)
     check_shape("x", x, (None,) * (len(lead) + 2), (*lead, "H", "P"))
     dims, P = tuple(x.shape[:-1]), x.shape[-1]
     check_shape("dt", dt, dims, (*lead, "H"))
-    check_shape("lam", lam, dims, (*lead, "H"))
+    check_shape("A", A, dims, (*lead, "H"))
+    check_shape("trap", trap, dims, (*lead, "H"))
     check_shape("B", B, (*dims, None), (*lead, "H", "N"))
     N = B.shape[-1]
-    if N % 2:
-        raise ValueError(f"B: expected an even state size N for the rotation, got N={N}")
     check_shape("C", C, (*dims, N), (*lead, "H", "N"))
-    check_shape("theta", theta, (*dims, N // 2), (*lead, "H", "N/2"))
+    check_shape("angles", angles, (*dims, None), (*lead, "H", "S"))
+    S = angles.shape[-1]
+    if not 1 <= S <= N // 2:
+        raise ValueError(f"angles: expected 1 <= S <= N/2 = {N // 2} rotation angles, got S={S}")
     H = dims[-1]
-    check_shape("A", A, (H,), ("H",))
     if D is not None:
         check_shape("D", D, (H,), ("H",))
-    if state is not None:
+    if state is not None or not time_axis:  # the step needs a state, the chunked form may not
         if not isinstance(state, Mamba3State):
             raise ValueError(f"state: expected a Mamba3State, got {type(state).__name__}")
         b = dims[0]
-        for name, t, shape in zip(
-            Mamba3State._fields,
-            state,
-            ((b, H, P, N), (b, H, N // 2), (b, H, N), (b, H, P)),
-            strict=True,
-        ):
+        shapes = ((b, H, P, N), (b, H, S), (b, H, N), (b, H, P))
+        for name, t, shape in zip(Mamba3State._fields, state, shapes, strict=True):
             check_shape(f"state.{name}", t, shape)
-
-
-def _coefficients(dt, A, lam):
-    alpha_log = dt * A
-    return alpha_log, lam * dt, (1 - lam) * dt * alpha_log.exp()
-
-
-def _wrap(angle: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(angle, 2 * math.pi)
 
 
 def mamba3_step(
@@ -109,36 +135,35 @@ def mamba3_step(
     A: torch.Tensor,
     B: torch.Tensor,
     C: torch.Tensor,
-    lam: torch.Tensor,
-    theta: torch.Tensor,
+    trap: torch.Tensor,
+    angles: torch.Tensor,
     state: Mamba3State,
     *,
     D: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, Mamba3State]:
-    """One step; shapes as in :func:`mamba3_chunked` without the time axis."""
-    _check(x, dt, A, B, C, lam, theta, D, state, time_axis=False)
-    cd = compute_dtype(x, state.ssm)
-    x, dt, B, C, lam, theta = (t.to(cd) for t in (x, dt, B, C, lam, theta))
-    angle = state.angle.to(cd) + dt.unsqueeze(-1) * theta
+    """One step: ``x [B,H,P]``, ``dt, A, trap [B,H]``, ``B, C [B,H,N]``, ``angles [B,H,S]``.
+
+    Returns ``y [B,H,P]`` in the dtype of ``x`` and the new state in float32 (float64 for float64
+    input or state).
+    """
+    _check(x, dt, A, B, C, trap, angles, D, state, time_axis=False)
+    cd = compute_dtype(x, dt, A, B, C, trap, angles, *state)
+    xs, dt, A, B, C, trap, angles = (t.to(cd) for t in (x, dt, A, B, C, trap, angles))
+    angle = wrap_angle(state.angle.to(cd) + dt.unsqueeze(-1) * math.pi * angles.tanh())
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
-    alpha_log, gamma, beta = _coefficients(dt, A.to(cd), lam)
-    h = state.ssm.to(cd) * alpha_log.exp()[..., None, None]
-    h = h + (gamma.unsqueeze(-1) * x).unsqueeze(-1) * Bt.unsqueeze(-2)
-    h = h + (beta.unsqueeze(-1) * state.prev_x.to(cd)).unsqueeze(-1) * state.prev_b.to(
-        cd
-    ).unsqueeze(-2)
+    lam, alpha = torch.sigmoid(trap), (A * dt).exp()
+    gamma, beta = lam * dt, (1 - lam) * dt * alpha
+    h = state.ssm.to(cd) * alpha[..., None, None]
+    h = h + (beta[..., None] * state.prev_x.to(cd))[..., None] * state.prev_b.to(cd)[..., None, :]
+    h = h + (gamma[..., None] * xs)[..., None] * Bt[..., None, :]
     y = torch.einsum("bhpn,bhn->bhp", h, Ct)
     if D is not None:
-        y = y + x * D.to(cd).unsqueeze(-1)
-    sd = state.ssm.dtype
-    new = Mamba3State(h.to(sd), _wrap(angle).to(sd), Bt.to(sd), x.to(sd))
-    return y, new
+        y = y + xs * D.to(cd)[..., None]
+    return y.to(x.dtype), Mamba3State(h, angle, Bt, xs)
 
 
-def _segment_cumsum(
-    inc: torch.Tensor, init: torch.Tensor, reset: torch.Tensor | None
-) -> torch.Tensor:
-    """``phi_t = phi_{t-1} + inc_t`` along dim 1, restarting from 0 at resets, from ``init`` else."""
+def _segment_cumsum(inc: torch.Tensor, init: torch.Tensor, reset: torch.Tensor | None):
+    """``phi_t = phi_{t-1} + inc_t`` along dim 1, from 0 at resets, from ``init`` before them."""
     cs = inc.cumsum(1)
     if reset is None:
         return cs + init.unsqueeze(1)
@@ -156,51 +181,57 @@ def mamba3_chunked(
     A: torch.Tensor,
     B: torch.Tensor,
     C: torch.Tensor,
-    lam: torch.Tensor,
-    theta: torch.Tensor,
+    trap: torch.Tensor,
+    angles: torch.Tensor,
     *,
     D: torch.Tensor | None = None,
     state: Mamba3State | None = None,
     reset: torch.Tensor | None = None,
     chunk_size: int = 64,
 ) -> tuple[torch.Tensor, Mamba3State]:
-    """``x [B,T,H,P]``, ``dt, lam [B,T,H]``, ``A, D [H]``, ``B, C [B,T,H,N]``, ``theta [B,T,H,N/2]``."""
-    _check(x, dt, A, B, C, lam, theta, D, state, time_axis=True)
+    """Whole sequence: ``x [B,T,H,P]``, ``dt, A, trap [B,T,H]``, ``B, C [B,T,H,N]``,
+    ``angles [B,T,H,S]``, ``D [H]``, ``state`` a :class:`Mamba3State` (zero if ``None``),
+    ``reset [B,T]`` bool.
+
+    Returns ``y [B,T,H,P]`` in the dtype of ``x`` and the final state (float32, or float64).
+    """
+    _check(x, dt, A, B, C, trap, angles, D, state, time_axis=True)
     Bsz, T, H, P = x.shape
-    N = B.shape[-1]
+    N, S = B.shape[-1], angles.shape[-1]
     check_reset(reset, Bsz, T)
-    out_dtype, cd = x.dtype, compute_dtype(x, B, C, dt)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size: expected >= 1, got {chunk_size}")
+    inputs = (x, dt, A, B, C, trap, angles)
+    cd = compute_dtype(*inputs, *(() if state is None else state))
+    fin = FiniteInputs(inputs, state, reset)
     if state is None:
-        state = Mamba3State.zeros(Bsz, H, P, N, dtype=cd, device=x.device)
-    x, dt, B, C, lam, theta = (t.to(cd) for t in (x, dt, B, C, lam, theta))
+        state = Mamba3State.zeros(Bsz, H, P, N, S, dtype=cd, device=x.device)
+    else:
+        state = Mamba3State(*(s.to(cd) for s in fin.states))
+    xs, dt, A, B, C, trap, angles = (t.to(cd) for t in fin.inputs)
 
-    angle = _segment_cumsum(dt.unsqueeze(-1) * theta, state.angle.to(cd), reset)
+    inc = dt.unsqueeze(-1).double() * math.pi * angles.double().tanh()
+    angle = wrap_angle(_segment_cumsum(inc, state.angle.double(), reset)).to(cd)
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
-    alpha_log, gamma, beta = _coefficients(dt, A.to(cd), lam)
-
-    # the trapezoid's left end: the previous step's (x, B~), from the state at t=0, zero at resets
-    prev_x = torch.cat([state.prev_x.to(cd).unsqueeze(1), x[:, :-1]], dim=1)
-    prev_b = torch.cat([state.prev_b.to(cd).unsqueeze(1), Bt[:, :-1]], dim=1)
+    lam = torch.sigmoid(trap)
+    ahead = (1 - lam[:, 1:]) * dt[:, 1:]  # (1 - lam_{t+1}) dt_{t+1}
     if reset is not None:
-        prev_x = prev_x.masked_fill(reset[..., None, None], 0.0)
+        ahead = ahead.masked_fill(reset[:, 1:, None], 0.0)
+    ahead = torch.cat([ahead, ahead.new_zeros(Bsz, 1, H)], dim=1)
+    left = ((1 - lam[:, 0]) * dt[:, 0])[..., None, None]
+    h0 = state.ssm + left * state.prev_x[..., None] * state.prev_b[..., None, :]
 
-    y1, h1 = decay_scan_chunked(
+    y, h = decay_scan_finite(
         Ct,
         Bt,
-        gamma.unsqueeze(-1) * x,
-        alpha_log,
-        state=state.ssm.to(cd),
+        (lam * dt + ahead)[..., None] * xs,
+        A * dt,
+        state=h0,
         reset=reset,
         chunk_size=chunk_size,
     )
-    y2, h2 = decay_scan_chunked(
-        Ct, prev_b, beta.unsqueeze(-1) * prev_x, alpha_log, reset=reset, chunk_size=chunk_size
-    )
-    y = y1 + y2
+    y = y - (ahead * (C * B).sum(-1))[..., None] * xs
     if D is not None:
-        y = y + x * D.to(cd).unsqueeze(-1)
-    sd = state.ssm.dtype
-    new = Mamba3State(
-        (h1 + h2).to(sd), _wrap(angle[:, -1]).to(sd), Bt[:, -1].to(sd), x[:, -1].to(sd)
-    )
-    return y.to(out_dtype), new
+        y = y + xs * D.to(cd)[..., None]
+    y, *new = fin.finish(y, h, angle[:, -1], Bt[:, -1], xs[:, -1])
+    return y.to(x.dtype), Mamba3State(*new)
