@@ -201,19 +201,19 @@ def mamba3_chunked(
     check_reset(reset, Bsz, T)
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected >= 1, got {chunk_size}")
-    inputs = (x, dt, A, B, C, trap, angles)
-    cd = compute_dtype(*inputs, *(() if state is None else state))
-    fin = FiniteInputs(inputs, state, reset)
+    cd = compute_dtype(x, dt, A, B, C, trap, angles, *(() if state is None else state))
+    # gates first: a saturated pre-activation (+-inf) is a valid input, NaN is not
+    lam, theta = torch.sigmoid(trap.to(cd)), math.pi * angles.to(cd).tanh()
+    fin = FiniteInputs((x, dt, A, B, C, lam, theta), state, reset)
     if state is None:
         state = Mamba3State.zeros(Bsz, H, P, N, S, dtype=cd, device=x.device)
     else:
         state = Mamba3State(*(s.to(cd) for s in fin.states))
-    xs, dt, A, B, C, trap, angles = (t.to(cd) for t in fin.inputs)
+    xs, dt, A, B, C, lam, theta = (t.to(cd) for t in fin.inputs)
 
-    inc = dt.unsqueeze(-1).double() * math.pi * angles.double().tanh()
+    inc = dt.unsqueeze(-1).double() * theta.double()
     angle = wrap_angle(_segment_cumsum(inc, state.angle.double(), reset)).to(cd)
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
-    lam = torch.sigmoid(trap)
     ahead = (1 - lam[:, 1:]) * dt[:, 1:]  # (1 - lam_{t+1}) dt_{t+1}
     if reset is not None:
         ahead = ahead.masked_fill(reset[:, 1:, None], 0.0)
