@@ -57,6 +57,7 @@ import torch
 import torch.nn.functional as F
 
 from recat_rl.ops._checks import check_reset, check_shape, segment_ids
+from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.nonfinite import FiniteInputs
 from recat_rl.ops.precision import compute_dtype
 
@@ -158,6 +159,7 @@ def gated_delta_rule_chunked(
     reset: torch.Tensor | None = None,
     chunk_size: int = 64,
     scale: float | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gated delta rule over a whole sequence, chunked (see the module docstring).
 
@@ -170,6 +172,8 @@ def gated_delta_rule_chunked(
         reset: bool ``[B, T]``; the state is zeroed before step ``t`` where true.
         chunk_size: steps per chunk; ``T`` need not be a multiple of it.
         scale: output scale, default ``K ** -0.5``.
+        backend: the kernel (:mod:`recat_rl.ops.backends`: ``"torch"``, ``"fla"``; default
+            automatic).
 
     Returns:
         ``o [B, T, H, V]`` in the input dtype and the final state ``[B, H, K, V]`` in float32
@@ -180,6 +184,11 @@ def gated_delta_rule_chunked(
     V = v.shape[-1]
     check_reset(reset, B, T)
     check_chunk_size(chunk_size)
+    fast = fast_kernel("gated_deltanet", "chunked", backend, q)
+    if fast is not None:
+        return fast(
+            q, k, v, log_alpha, beta, state=state, reset=reset, chunk_size=chunk_size, scale=scale
+        )
     dtype = q.dtype
     ct = compute_dtype(q, k, v, log_alpha, beta, *(() if state is None else (state,)))
     scale = K**-0.5 if scale is None else scale
@@ -213,6 +222,7 @@ def gated_delta_rule_step(
     state: torch.Tensor,
     *,
     scale: float | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One step of the gated delta rule: ``q, k [B, H, K]``, ``v [B, H, V]``, ``log_alpha, beta
     [B, H]``, ``state [B, H, K, V]`` -> ``(o [B, H, V], new state)``.
@@ -221,6 +231,9 @@ def gated_delta_rule_step(
     ``q``, ``k`` L2-normalized.
     """
     _check_args(q, k, v, log_alpha, beta, state, ("B",))
+    fast = fast_kernel("gated_deltanet", "step", backend, q)
+    if fast is not None:
+        return fast(q, k, v, log_alpha, beta, state, scale=scale)
     K = q.shape[-1]
     dtype, ct = q.dtype, compute_dtype(q, k, v, log_alpha, beta, state)
     scale = K**-0.5 if scale is None else scale

@@ -53,6 +53,7 @@ from __future__ import annotations
 import torch
 
 from recat_rl.ops._checks import check_reset, check_shape
+from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.gated_delta_rule import (
     EpisodeMasks,
     check_chunk_size,
@@ -124,6 +125,7 @@ def gated_delta_rule2_chunked(
     reset: torch.Tensor | None = None,
     chunk_size: int = 64,
     scale: float | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gated DeltaNet-2 over a whole sequence, chunked (see the module docstring).
 
@@ -137,6 +139,8 @@ def gated_delta_rule2_chunked(
         reset: bool ``[B, T]``; the state is zeroed before step ``t`` where true.
         chunk_size: steps per chunk; ``T`` need not be a multiple of it.
         scale: output scale, default ``K ** -0.5``.
+        backend: the kernel (:mod:`recat_rl.ops.backends`: ``"torch"``, ``"fla"``; default
+            automatic).
 
     Returns:
         ``o [B, T, H, V]`` in the input dtype and the final state ``[B, H, K, V]`` in float32
@@ -147,6 +151,20 @@ def gated_delta_rule2_chunked(
     V = v.shape[-1]
     check_reset(reset, B, T)
     check_chunk_size(chunk_size)
+    fast = fast_kernel("gated_deltanet2", "chunked", backend, q)
+    if fast is not None:
+        return fast(
+            q,
+            k,
+            v,
+            log_decay,
+            erase,
+            write,
+            state=state,
+            reset=reset,
+            chunk_size=chunk_size,
+            scale=scale,
+        )
     dtype = q.dtype
     inputs = (q, k, v, log_decay, erase, write)
     ct = compute_dtype(*inputs, *(() if state is None else (state,)))
@@ -181,6 +199,7 @@ def gated_delta_rule2_step(
     state: torch.Tensor,
     *,
     scale: float | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One step of Gated DeltaNet-2: ``q, k, log_decay, erase [B, H, K]``, ``v, write [B, H, V]``,
     ``state [B, H, K, V]`` -> ``(o [B, H, V], new state)``.
@@ -189,6 +208,9 @@ def gated_delta_rule2_step(
     ``q``, ``k`` L2-normalized.
     """
     _check_args(q, k, v, log_decay, erase, write, state, ("B",))
+    fast = fast_kernel("gated_deltanet2", "step", backend, q)
+    if fast is not None:
+        return fast(q, k, v, log_decay, erase, write, state, scale=scale)
     dtype, ct = q.dtype, compute_dtype(q, k, v, log_decay, erase, write, state)
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     q, k, v, g, b, w = (x.to(ct) for x in (q, k, v, log_decay, erase, write))

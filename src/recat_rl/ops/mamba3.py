@@ -56,6 +56,7 @@ from typing import NamedTuple
 import torch
 
 from recat_rl.ops._checks import check_reset, check_shape
+from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.decay_scan import decay_scan_finite
 from recat_rl.ops.nonfinite import FiniteInputs
 from recat_rl.ops.precision import compute_dtype
@@ -140,13 +141,17 @@ def mamba3_step(
     state: Mamba3State,
     *,
     D: torch.Tensor | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, Mamba3State]:
     """One step: ``x [B,H,P]``, ``dt, A, trap [B,H]``, ``B, C [B,H,N]``, ``angles [B,H,S]``.
 
     Returns ``y [B,H,P]`` in the dtype of ``x`` and the new state in float32 (float64 for float64
-    input or state).
+    input or state). ``backend``: see :mod:`recat_rl.ops.backends` (``"torch"``, ``"mamba_ssm"``).
     """
     _check(x, dt, A, B, C, trap, angles, D, state, time_axis=False)
+    fast = fast_kernel("mamba3", "step", backend, x)
+    if fast is not None:
+        return fast(x, dt, A, B, C, trap, angles, state, D=D)
     cd = compute_dtype(x, dt, A, B, C, trap, angles, *state)
     xs, dt, A, B, C, trap, angles = (t.to(cd) for t in (x, dt, A, B, C, trap, angles))
     angle = wrap_angle(state.angle.to(cd) + dt.unsqueeze(-1) * math.pi * angles.tanh())
@@ -188,6 +193,7 @@ def mamba3_chunked(
     state: Mamba3State | None = None,
     reset: torch.Tensor | None = None,
     chunk_size: int = 64,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, Mamba3State]:
     """Whole sequence: ``x [B,T,H,P]``, ``dt, A, trap [B,T,H]``, ``B, C [B,T,H,N]``,
     ``angles [B,T,H,S]``, ``D [H]``, ``state`` a :class:`Mamba3State` (zero if ``None``),
@@ -201,6 +207,10 @@ def mamba3_chunked(
     check_reset(reset, Bsz, T)
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected >= 1, got {chunk_size}")
+    fast = fast_kernel("mamba3", "chunked", backend, x)
+    if fast is not None:
+        kw = dict(D=D, state=state, reset=reset, chunk_size=chunk_size)
+        return fast(x, dt, A, B, C, trap, angles, **kw)
     cd = compute_dtype(x, dt, A, B, C, trap, angles, *(() if state is None else state))
     # gates first: a saturated pre-activation (+-inf) is a valid input, NaN is not
     lam, theta = torch.sigmoid(trap.to(cd)), math.pi * angles.to(cd).tanh()

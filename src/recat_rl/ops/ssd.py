@@ -6,7 +6,9 @@ Per batch row and head, with scalar decay ``A < 0`` and step size ``dt > 0``::
     y_t = h_t C_t + D x_t
 
 This is the scalar-decay recurrence of :mod:`recat_rl.ops.decay_scan` with ``q = C``,
-``k = B``, ``v = dt x`` and ``log a = dt A``.
+``k = B``, ``v = dt x`` and ``log a = dt A``. ``backend=`` picks the kernel
+(:mod:`recat_rl.ops.backends`: ``"torch"``, ``"mamba_ssm"``, ``"fla"``; default: automatic).
+The state is float32 (float64 for float64 input), ``y`` in the dtype of ``x``.
 
 Examples:
     >>> import torch
@@ -27,6 +29,7 @@ from __future__ import annotations
 import torch
 
 from recat_rl.ops._checks import check_shape
+from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.decay_scan import decay_scan_chunked, decay_scan_step
 
 
@@ -55,9 +58,13 @@ def ssd_chunked(
     state: torch.Tensor | None = None,
     reset: torch.Tensor | None = None,
     chunk_size: int = 64,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``x [B,T,H,P]``, ``dt [B,T,H]``, ``A [H]``, ``B, C [B,T,H,N]``, ``D [H]``, ``state [B,H,P,N]``."""
     _check_ssd(x, dt, A, D, time_axis=True)
+    fast = fast_kernel("mamba2", "chunked", backend, x)
+    if fast is not None:
+        return fast(x, dt, A, B, C, D=D, state=state, reset=reset, chunk_size=chunk_size)
     y, h = decay_scan_chunked(
         C, B, x * dt.unsqueeze(-1), dt * A, state=state, reset=reset, chunk_size=chunk_size
     )
@@ -73,8 +80,12 @@ def ssd_step(
     state: torch.Tensor,
     *,
     D: torch.Tensor | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One step: ``x [B,H,P]``, ``dt [B,H]``, ``B, C [B,H,N]``, ``state [B,H,P,N]``."""
     _check_ssd(x, dt, A, D, time_axis=False)
+    fast = fast_kernel("mamba2", "step", backend, x)
+    if fast is not None:
+        return fast(x, dt, A, B, C, state, D=D)
     y, h = decay_scan_step(C, B, x * dt.unsqueeze(-1), dt * A, state)
     return _skip(y.to(x.dtype), x, D), h
