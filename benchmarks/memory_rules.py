@@ -3,24 +3,86 @@
 For every rule at d_model=256 (parameters matched to Mamba-2's count):
 * the chunked forward against a Python loop of ``step`` for T in {256, 1024, 4096};
 * the latency of one ``step`` with t = 10, 1000 and 4000 steps already in the state (the SSM
-  rules stay flat; attention grows with its KV cache).
-Writes ``benchmarks/results/memory_rules.json`` and prints a table.
+  rules stay flat; attention grows with its KV cache);
+* accuracy over a long sequence (T = 16,384, float32, batch 1, no reset, one thread): the
+  chunked forward against the step loop, and both against the float64 chunked forward (the
+  float64 kernels equal the plain-loop references of ``tests/test_reference_rules.py``); max
+  relative error ``max |a - b| / max |b|`` of the outputs (over all steps and over the last
+  1,024) and of every state entry (angles modulo 2 pi, relative to 2 pi). Every rule but
+  attention, which is no scan (exact softmax over its cache, nothing accumulates): its loop of
+  16,384 steps over a growing cache would take longer than the rest of this benchmark;
+* the kernel backend every rule ran on (:mod:`recat_rl.ops.backends`).
+Writes ``benchmarks/results/memory_rules.json`` and prints tables.
 
-    python benchmarks/memory_rules.py            # full (about 10 minutes on 2 cores)
-    python benchmarks/memory_rules.py --quick    # T up to 1024, fewer repeats
+    python benchmarks/memory_rules.py            # full (about 12 minutes on 2 quiet cores)
+    python benchmarks/memory_rules.py --quick    # timings for T up to 1024, fewer repeats
+    python benchmarks/memory_rules.py --accuracy-only   # keeps the timing rows of the last run
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 
 import torch
 
-from _common import write_results
+from _common import RESULTS, write_results
 from recat_rl.nn import MIXERS, build_mixer, count_parameters
-from recat_rl.nn.selfcheck import DEFAULT_OPTIONS, median_time, step_loop
+from recat_rl.nn.selfcheck import DEFAULT_OPTIONS, median_time, rule_backends, step_loop
 
 D_MODEL = 256
+LONG_T = 16_384
+
+
+def max_rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    """``max |a - b| / max |b|`` in float64."""
+    a, b = a.double(), b.double()
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
+
+
+def angle_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Largest angle difference modulo 2 pi, relative to 2 pi."""
+    d = torch.remainder(a.double() - b.double() + math.pi, 2 * math.pi) - math.pi
+    return float(d.abs().max() / (2 * math.pi))
+
+
+def state_errors(s, ref) -> dict[str, float]:
+    keys = s.keys(include_nested=True, leaves_only=True)
+    return {
+        "/".join(k) if isinstance(k, tuple) else k: (angle_err if k == "angle" else max_rel)(
+            s[k], ref[k]
+        )
+        for k in keys
+    }
+
+
+@torch.inference_mode()
+def long_sequence_accuracy(rule: str, T: int) -> dict:
+    """Chunked vs step (float32) and both vs float64 chunked, over ``T`` steps of one row."""
+    mixer = build_mixer(rule, D_MODEL, **DEFAULT_OPTIONS[rule]).eval()
+    x = torch.randn(1, T, D_MODEL)
+    y_c, s_c = mixer(x)
+    state = mixer.init_state(1)
+    ys = []
+    for t in range(T):
+        y_t, state = mixer.step(x[:, t], state)
+        ys.append(y_t)
+    y_s, s_s = torch.stack(ys, 1), state
+    y_64, s_64 = mixer.double()(x.double())
+    tail = slice(T - 1024, T)
+    return dict(
+        rule=rule,
+        T=T,
+        backend=rule_backends()[rule],
+        chunked_vs_step=max_rel(y_c, y_s),
+        chunked_vs_step_last_1024=max_rel(y_c[:, tail], y_s[:, tail]),
+        chunked_vs_float64=max_rel(y_c, y_64),
+        step_vs_float64=max_rel(y_s, y_64),
+        state_chunked_vs_step=state_errors(s_c, s_s),
+        state_chunked_vs_float64=state_errors(s_c, s_64),
+        state_step_vs_float64=state_errors(s_s, s_64),
+    )
 
 
 @torch.inference_mode()
@@ -36,6 +98,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="T up to 1024, fewer repeats")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--long-T", type=int, default=LONG_T, help="length of the accuracy run")
+    parser.add_argument(
+        "--accuracy-only",
+        action="store_true",
+        help="measure only the accuracy; keep the timing rows of the results file, marked so",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -43,8 +111,11 @@ def main() -> None:
     repeats = 3 if args.quick else 5
 
     budget = count_parameters(build_mixer("mamba2", D_MODEL, **DEFAULT_OPTIONS["mamba2"]))
-    rows = []
-    for rule in MIXERS:
+    rows, timing_from = [], "this run"
+    if args.accuracy_only:
+        previous = json.loads((RESULTS / "memory_rules.json").read_text())
+        rows, timing_from = previous["rows"], f"an earlier run, on {previous['machine']}"
+    for rule in () if args.accuracy_only else MIXERS:
         opts = dict(DEFAULT_OPTIONS[rule])
         mixer = build_mixer(rule, D_MODEL, param_budget=budget, **opts).eval()
         step_us = {t: step_latency_us(mixer, t, 50) for t in (10, 1000, 4000)}
@@ -55,6 +126,7 @@ def main() -> None:
             rows.append(
                 dict(
                     rule=rule,
+                    backend=rule_backends()[rule],
                     params=count_parameters(mixer),
                     T=T,
                     chunked_s=chunked,
@@ -70,9 +142,36 @@ def main() -> None:
                 + "  ".join(f"t={t}:{us:>7.0f}us" for t, us in step_us.items()),
                 flush=True,
             )
+    long_T = args.long_T
+    torch.set_num_threads(1)  # the step loop is latency-bound: one thread is steadier
+    print(
+        f"\naccuracy at T={long_T}, float32, max relative error (states: the worst entry)\n"
+        f"{'rule':<16}{'backend':<9}{'chunk/step':>11}{'chunk/f64':>11}{'step/f64':>11}"
+        f"{'state c/s':>11}"
+    )
+    accuracy = []
+    for rule in (r for r in MIXERS if r != "attention"):
+        a = long_sequence_accuracy(rule, long_T)
+        accuracy.append(a)
+        print(
+            f"{rule:<16}{a['backend']:<9}{a['chunked_vs_step']:>11.2e}"
+            f"{a['chunked_vs_float64']:>11.2e}{a['step_vs_float64']:>11.2e}"
+            f"{max(a['state_chunked_vs_step'].values()):>11.2e}",
+            flush=True,
+        )
     path = write_results(
         "memory_rules",
-        {"d_model": D_MODEL, "param_budget": budget, "options": DEFAULT_OPTIONS, "rows": rows},
+        {
+            "d_model": D_MODEL,
+            "param_budget": budget,
+            "options": DEFAULT_OPTIONS,
+            "backends": rule_backends(),
+            "quick": args.quick,
+            "timing_rows_measured_in": timing_from,
+            "rows": rows,
+            "accuracy": accuracy,
+            "accuracy_note": "attention not measured at this length: no scan, see the docstring",
+        },
     )
     print(f"wrote {path}")
 

@@ -355,3 +355,22 @@ def test_bf16_input_at_4096_steps(rule):
     for name, a, b in zip(names, s, s_loop, strict=True):
         err = angle_gap(a, b.double()) if name == "angle" else max_rel(a, b.double())
         assert err <= 1e-4, (name, err)
+
+
+def test_mamba3_float32_angle_does_not_drift_over_4096_steps():
+    """The cumulative angle in float32 over 4,096 steps advancing ~0.5 rad each (~40 wraps):
+    chunked and step stay within a few float32 roundings of the float64 reference (an unwrapped
+    float32 cumsum is ~1e-4 rad off here, a float32 ``2 pi`` in the wrap 1e-5)."""
+    T = 4096
+    d, c, state = make_case("mamba3", T)
+    d, state = {k: v[:1] for k, v in d.items()}, tuple(s[:1] for s in state)
+    y_ref, s_ref = mamba3_reference(**d, **c, state=state, reset=None)
+    f32 = ({k: v.float() for k, v in d.items()}, {k: v.float() for k, v in c.items()})
+    s32 = tuple(s.float() for s in state)
+    for what, (y, s) in (
+        ("chunked", run_chunked("mamba3", *f32, s32, None)),
+        ("step", run_step_loop("mamba3", *f32, s32, None)),
+    ):
+        assert max_rel(y, y_ref) <= 1e-6, what
+        assert angle_gap(s[1], s_ref[1]) <= 3e-6, (what, angle_gap(s[1], s_ref[1]))
+        assert max_rel(s[0], s_ref[0]) <= 2e-5, what

@@ -16,7 +16,8 @@ results ambiguous. Layer, for ``H = d_inner / head_dim`` heads and ``S = num_rop
 ``dt`` and ``A`` are computed in float32 (float64 for float64 input), as the official casts them.
 ``angles`` (the rotation rates) are shared by all heads; ``S = floor(rope_fraction * N / 2)``
 pairs of channels rotate (``rope_fraction = 0.5``: ``N/4`` pairs, the official default), bounded
-by ``pi tanh(.)`` in the kernel. No short conv, no output norm (the official defaults
+by ``pi tanh(.)`` in the kernel. ``backend`` picks the kernel (:mod:`recat_rl.ops.backends`;
+default: automatic, ``RECAT_RL_BACKEND``). No short conv, no output norm (the official defaults
 ``is_outproj_norm=False``, SISO). MIMO is not implemented.
 State: ``"ssm" [H, P, N]``, ``"angle" [H, S]``, ``"prev_b" [H, N]``, ``"prev_x" [H, P]``, all
 float32 (float64 for float64 input) whatever the input dtype.
@@ -94,6 +95,7 @@ class Mamba3(Mixer):
         dt_max: float = 0.1,
         chunk_size: int = 64,
         bias: bool = False,
+        backend: str | None = None,
     ) -> None:
         super().__init__(d_model)
         d_inner = inner_width(d_model, d_inner, expand, head_dim)
@@ -103,6 +105,7 @@ class Mamba3(Mixer):
             raise ValueError(f"A_floor: expected > 0, got {A_floor}")
         self.d_state, self.head_dim, self.d_inner = d_state, head_dim, d_inner
         self.n_heads, self.chunk_size, self.A_floor = d_inner // head_dim, chunk_size, A_floor
+        self.backend = backend
         self.num_rope_angles = rope_angles(d_state, rope_fraction)
         H, N = self.n_heads, d_state
         self._sizes = [d_inner, d_inner, N, N, H, H, H, self.num_rope_angles]
@@ -152,11 +155,16 @@ class Mamba3(Mixer):
     def _forward(self, x, state, reset):
         z, kin = self._inputs(x)
         y, s = mamba3_chunked(
-            **kin, D=self.D, state=self._state(state), reset=reset, chunk_size=self.chunk_size
+            **kin,
+            D=self.D,
+            state=self._state(state),
+            reset=reset,
+            chunk_size=self.chunk_size,
+            backend=self.backend,
         )
         return self._out(y, z), TensorDict(s._asdict(), batch_size=state.batch_size)
 
     def _step(self, x, state):
         z, kin = self._inputs(x)
-        y, s = mamba3_step(**kin, state=self._state(state), D=self.D)
+        y, s = mamba3_step(**kin, state=self._state(state), D=self.D, backend=self.backend)
         return self._out(y, z), TensorDict(s._asdict(), batch_size=state.batch_size)

@@ -7,7 +7,7 @@ real). The inputs are the official kernel's (pre-activation ``trap`` and ``angle
 kernel takes them unchanged. Per row and head, with ``S <= N/2`` rotated channel pairs::
 
     theta_t = pi tanh(angles_t)                             (bounded rate, S angles)
-    phi_t   = (phi_{t-1} + dt_t theta_t) mod 2 pi           (cumulative angle)
+    phi_t   = (phi_{t-1} + dt_t theta_t) mod 2 pi           (cumulative angle, in [-pi, pi))
     B~_t    = R(phi_t) B_t,   C~_t = R(phi_t) C_t           (pairs (2i, 2i+1), i < S, rotated)
     lam_t   = sigmoid(trap_t)                               (trapezoid gate)
     alpha_t = exp(A_t dt_t),  gamma_t = lam_t dt_t,  beta_t = (1 - lam_t) dt_t alpha_t
@@ -27,7 +27,9 @@ x_t B~_t^T`` obeys ``h'_t = alpha_t h'_{t-1} + (gamma_t + s_t) x_t B~_t^T``, so
 ``y_t = h'_t C~_t - s_t (C_t . B_t) x_t + D x_t``, and the scan starts from
 ``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. The cumulative angle is summed in float64 and
 reduced mod 2 pi before the rotation, so that its float32 error stays at one rounding whatever
-the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096). The state and the angle
+the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096); the step adds and
+reduces in float64 too, so that it rounds once per step (a float32 ``2 pi`` alone is 1.7e-7 rad
+off at every wrap). The state and the angle
 are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
 (:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
 
@@ -100,8 +102,10 @@ def rotate_pairs(u: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """``angle mod 2 pi`` in ``[0, 2 pi)``, as the official kernels store it."""
-    return angle - TWO_PI * torch.floor(angle / TWO_PI)
+    """``angle`` reduced mod 2 pi to ``[-pi, pi)`` (the official kernels use ``[0, 2 pi)``; any
+    representative gives the same rotation, and the smaller magnitude halves the float32
+    rounding of the stored angle). Use float64 input: 2 pi is then exact to 1e-16."""
+    return angle - TWO_PI * torch.floor(angle / TWO_PI + 0.5)
 
 
 def _check(x, dt, A, B, C, trap, angles, D, state, time_axis):
@@ -154,7 +158,8 @@ def mamba3_step(
         return fast(x, dt, A, B, C, trap, angles, state, D=D)
     cd = compute_dtype(x, dt, A, B, C, trap, angles, *state)
     xs, dt, A, B, C, trap, angles = (t.to(cd) for t in (x, dt, A, B, C, trap, angles))
-    angle = wrap_angle(state.angle.to(cd) + dt.unsqueeze(-1) * math.pi * angles.tanh())
+    inc = dt.unsqueeze(-1) * math.pi * angles.tanh()
+    angle = wrap_angle(state.angle.double() + inc.double()).to(cd)  # one rounding per step
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     lam, alpha = torch.sigmoid(trap), (A * dt).exp()
     gamma, beta = lam * dt, (1 - lam) * dt * alpha
