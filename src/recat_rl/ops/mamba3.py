@@ -27,9 +27,9 @@ x_t B~_t^T`` obeys ``h'_t = alpha_t h'_{t-1} + (gamma_t + s_t) x_t B~_t^T``, so
 ``y_t = h'_t C~_t - s_t (C_t . B_t) x_t + D x_t``, and the scan starts from
 ``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. The cumulative angle is summed in float64 and
 reduced mod 2 pi before the rotation, so that its float32 error stays at one rounding whatever
-the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096); the step adds and
-reduces in float64 too, so that it rounds once per step (a float32 ``2 pi`` alone is 1.7e-7 rad
-off at every wrap). The state and the angle
+the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096). The step adds and
+reduces in float64 too and rounds once, when it stores the float32 angle; those roundings are
+what remains: a random walk of about 1e-5 rad after 16,384 steps. The state and the angle
 are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
 (:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
 
