@@ -22,10 +22,11 @@ The carried state is :class:`Mamba3State`: the ssm state, the cumulative angle a
 step's rotated ``B~`` and ``x`` (the trapezoid's left end). A reset zeroes all four.
 
 The chunked form is one scalar-decay scan (:mod:`recat_rl.ops.decay_scan`). With
-``s_t = (1 - lam_{t+1}) dt_{t+1}`` (0 at the last step and before a reset), ``h'_t = h_t + s_t
-x_t B~_t^T`` obeys ``h'_t = alpha_t h'_{t-1} + (gamma_t + s_t) x_t B~_t^T``, so
+``s_t = (1 - lam_{t+1}) dt_{t+1}`` (0 at the last step), ``h'_t = h_t + s_t x_t B~_t^T`` obeys
+``h'_t = alpha_t h'_{t-1} + (gamma_t + s_t) x_t B~_t^T``, so
 ``y_t = h'_t C~_t - s_t (C_t . B_t) x_t + D x_t``, and the scan starts from
-``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. The cumulative angle is summed in float64 and
+``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. Before a reset ``s_t`` needs no mask: the scan
+never carries ``h'`` across the reset, and the step's own term cancels. The cumulative angle is summed in float64 and
 reduced mod 2 pi before the rotation, so that its float32 error stays at one rounding whatever
 the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096). The step adds and
 reduces in float64 too and rounds once, when it stores the float32 angle; those roundings are
@@ -230,8 +231,6 @@ def mamba3_chunked(
     angle = wrap_angle(_segment_cumsum(inc, state.angle.double(), reset)).to(cd)
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     ahead = (1 - lam[:, 1:]) * dt[:, 1:]  # (1 - lam_{t+1}) dt_{t+1}
-    if reset is not None:
-        ahead = ahead.masked_fill(reset[:, 1:, None], 0.0)
     ahead = torch.cat([ahead, ahead.new_zeros(Bsz, 1, H)], dim=1)
     left = ((1 - lam[:, 0]) * dt[:, 0])[..., None, None]
     h0 = state.ssm + left * state.prev_x[..., None] * state.prev_b[..., None, :]
