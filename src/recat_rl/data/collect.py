@@ -8,6 +8,16 @@ on the same ``out`` resumes: finished episodes are kept, leftover partial folder
 and the attempts continue after the last recorded one, so no episode is lost or duplicated.
 A different task or env options for an existing ``out`` is an error.
 
+Every option is checked (the env is built) before anything is written, so a refused command
+leaves ``out`` as it was. One ``collect`` at a time writes to a folder: a second one is refused
+(``out/.collect.lock``); appends hold the dataset lock, so readers (``recat-rl train``,
+:func:`~recat_rl.data.load_demonstrations`) may run meanwhile. A damaged episode (a truncated
+or missing file, see :func:`~recat_rl.data.episodes.check_storage`) is refused by name;
+``repair=True`` (``--repair``) re-records it from its recorded seed (the expert and the
+simulation are deterministic, so the episode comes back as it was). Before each episode the
+free disk space is checked against the previous episode's size (a full disk would otherwise
+kill the process with SIGBUS while writing the memory-mapped files).
+
 ``on_episode`` (a callable receiving the episode index after it is safely on disk) is the
 documented hook for progress reporting and for tests that interrupt a collection.
 
@@ -21,23 +31,31 @@ Examples:
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import filelock
 import torch
 import tyro
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from recat_rl.data.episodes import (
+    REPAIR_HINT,
+    DamagedDataError,
+    damaged_episodes,
+    dataset_lock,
     episode_dir,
     finished_episodes,
-    merge_episodes,
+    merged_storage,
     read_manifest,
+    remove_episode,
     remove_partial,
     write_episode,
     write_manifest,
@@ -46,6 +64,7 @@ from recat_rl.envs import base_task, make_env, make_expert
 from recat_rl.envs.registry import task_name
 
 META = "attempt.json"
+COLLECT_LOCK = ".collect.lock"
 
 
 @dataclass
@@ -72,6 +91,8 @@ class CollectConfig:
     """also store episodes in which the expert failed"""
     progress: bool = True
     """show a progress bar"""
+    repair: bool = False
+    """re-collect damaged episodes (same index, same seed) instead of refusing the folder"""
 
 
 class ExpertPolicy:
@@ -115,72 +136,122 @@ def _adopt_orphans(root: Path, manifest: dict) -> None:
     known = {e["index"] for e in manifest["episodes"]}
     for index in finished_episodes(root):
         if index not in known:
-            meta = json.loads((episode_dir(root, index) / META).read_text())
+            path = episode_dir(root, index) / META
+            try:
+                meta = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as err:
+                raise DamagedDataError(f"{path}: unreadable ({err}); {REPAIR_HINT}") from err
             manifest["episodes"].append(meta)
     manifest["episodes"].sort(key=lambda e: e["index"])
     attempts = [e["attempt"] for e in manifest["episodes"]] + manifest["failed_attempts"]
     manifest["next_attempt"] = max([manifest["next_attempt"], *(a + 1 for a in attempts)])
 
 
+def _check_free_space(root: Path, needed: int) -> None:
+    free = shutil.disk_usage(root).free
+    if free < needed:
+        raise OSError(
+            errno.ENOSPC,
+            f"out: {root} has {free / 2**20:.1f} MiB free, the next episode needs about "
+            f"{needed / 2**20:.1f} MiB; free some space and rerun the same command (it resumes)",
+        )
+
+
+def _rerecord(root: Path, env, entry: dict) -> None:
+    """Replace episode ``entry["index"]`` by a new run of its attempt (same seed)."""
+    td = run_expert_episode(env, entry["seed"])
+    if td.shape[0] != entry["steps"]:
+        raise ValueError(
+            f"episode {entry['index']}: re-collected with {td.shape[0]} steps, the manifest "
+            f"records {entry['steps']}; the task is not deterministic for seed {entry['seed']}"
+        )
+    with dataset_lock(root):
+        remove_episode(root, entry["index"])
+        write_episode(root, entry["index"], _compact(td, entry["index"]), {META: entry})
+
+
 def collect(config: CollectConfig, on_episode: Callable[[int], None] | None = None) -> list[int]:
     """Collect until ``config.out`` holds ``config.episodes`` episodes; return their indices."""
+    if isinstance(config.episodes, bool) or not isinstance(config.episodes, int):
+        raise ValueError(f"episodes: expected a positive int, got {config.episodes!r}")
     if config.episodes < 1:
         raise ValueError(f"episodes: expected a positive int, got {config.episodes}")
     task = task_name(config.task)
     root = Path(config.out or f"demos/{task}")
-    root.mkdir(parents=True, exist_ok=True)
     options = _env_options(config)
     header = {"task": task, "options": options, "seed": config.seed}
     manifest = read_manifest(root)
-    if manifest is None:
-        manifest = {**header, "episodes": [], "failed_attempts": [], "next_attempt": 0}
-    elif {k: manifest[k] for k in header} != header:
+    if manifest is not None and {k: manifest.get(k) for k in header} != header:
         raise ValueError(
-            f"out: {root} holds a dataset of {json.dumps({k: manifest[k] for k in header})}, "
+            f"out: {root} holds a dataset of {json.dumps({k: manifest.get(k) for k in header})}, "
             f"not {json.dumps(header)}; use another folder"
         )
-    remove_partial(root)
-    _adopt_orphans(root, manifest)
-    write_manifest(root, manifest)
-    env = make_env(task, **options)
+    env = make_env(task, **options)  # checks every env option before anything is written
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        try:
+            with dataset_lock(root, COLLECT_LOCK).acquire(timeout=0):
+                return _collect(root, config, header, env, on_episode)
+        except filelock.Timeout:
+            raise ValueError(
+                f"out: another `recat-rl collect` is writing to {root} (it holds "
+                f"{root / COLLECT_LOCK}); wait for it to finish, or use another folder"
+            ) from None
+    finally:
+        env.close()
+
+
+def _collect(root: Path, config: CollectConfig, header: dict, env, on_episode) -> list[int]:
+    manifest = read_manifest(root)  # again: the lock holder before us may have written one
+    if manifest is None:
+        manifest = {**header, "episodes": [], "failed_attempts": [], "next_attempt": 0}
+    with dataset_lock(root):
+        remove_partial(root)
+        _adopt_orphans(root, manifest)
+        write_manifest(root, manifest)
+    damaged = damaged_episodes(root)
+    if damaged and not config.repair:
+        lines = "; ".join(f"episode {i}: {why}" for i, why in damaged.items())
+        raise DamagedDataError(f"out: {root} has damaged episodes ({lines}); {REPAIR_HINT}")
+    entries = {e["index"]: e for e in manifest["episodes"]}
+    for index in sorted(damaged):
+        _rerecord(root, env, entries[index])
     bar = tqdm(
         total=config.episodes,
         initial=len(manifest["episodes"]),
         disable=not config.progress,
-        desc=f"collect {task}",
+        desc=f"collect {task_name(config.task)}",
         unit="ep",
     )
+    needed = 0
     try:
         while len(manifest["episodes"]) < config.episodes:
+            _check_free_space(root, 2 * needed)  # the episode, then its copy in the buffer
             attempt = manifest["next_attempt"]
-            td = run_expert_episode(env, config.seed + attempt)
+            meta = {"index": len(manifest["episodes"]), "attempt": attempt}
+            meta["seed"] = config.seed + attempt
+            td = run_expert_episode(env, meta["seed"])
             success = bool(td["next", "success"][-1].item())
+            needed = td.bytes()
             if success or config.keep_failures:
-                index = len(manifest["episodes"])
-                meta = {
-                    "index": index,
-                    "attempt": attempt,
-                    "seed": config.seed + attempt,
-                    "steps": td.shape[0],
-                    "success": success,
-                }
-                write_episode(root, index, _compact(td, index), meta={META: meta})
-                manifest["episodes"].append(meta)
-            else:
-                index = None
-                manifest["failed_attempts"].append(attempt)
-            manifest["next_attempt"] = attempt + 1
-            write_manifest(root, manifest)
-            if index is not None:
+                meta.update(steps=td.shape[0], success=success)
+                with dataset_lock(root):
+                    write_episode(root, meta["index"], _compact(td, meta["index"]), {META: meta})
+                    manifest["episodes"].append(meta)
+                    manifest["next_attempt"] = attempt + 1
+                    write_manifest(root, manifest)
                 bar.update(1)
                 if on_episode is not None:
-                    on_episode(index)
+                    on_episode(meta["index"])
+            else:
+                with dataset_lock(root):
+                    manifest["failed_attempts"].append(attempt)
+                    manifest["next_attempt"] = attempt + 1
+                    write_manifest(root, manifest)
     finally:
         bar.close()
-        env.close()
-    indices = finished_episodes(root)
-    merge_episodes(root, indices)
-    return indices
+    merged_storage(root)  # build the merged buffer now rather than in the first reader
+    return finished_episodes(root)
 
 
 def main(argv: list[str]) -> int:

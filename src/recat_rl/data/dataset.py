@@ -21,12 +21,17 @@ import json
 import os
 from pathlib import Path
 
-from tensordict import TensorDict
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from torchrl.envs.transforms import NextStateReconstructor
 
-from recat_rl.data.episodes import BUFFER, finished_episodes, merged_storage
+from recat_rl.data.episodes import (
+    BUFFER,
+    dataset_lock,
+    finished_episodes,
+    merged_storage,
+    write_json_atomic,
+)
 from recat_rl.data.stats import compute_stats, load_stats, save_stats
 from recat_rl.keys import ACTION, STATE
 
@@ -35,18 +40,20 @@ CAMERAS = ("side", "wrist")
 
 
 def dataset_stats(path: str | os.PathLike) -> dict:
-    """Normalization statistics of a dataset folder (cached in ``stats.json``)."""
+    """Normalization statistics of a dataset folder (cached in ``stats.json``, written
+    atomically under the dataset lock, for the episodes listed in ``stats_episodes.json``)."""
     path = Path(path)
-    merged_storage(path)  # (re)builds DIR/buffer if the episodes changed
-    indices = finished_episodes(path)
-    cache = path / "stats.json"
-    tag = path / "stats_episodes.json"
-    if cache.exists() and tag.exists() and json.loads(tag.read_text()) == indices:
-        return load_stats(cache)
-    data = TensorDict.load_memmap(path / BUFFER).select(ACTION, STATE)  # memory-mapped
-    stats = compute_stats(data)
-    save_stats(stats, cache)
-    tag.write_text(json.dumps(indices))
+    cache, tag = path / "stats.json", path / "stats_episodes.json"
+    merged_storage(path)  # refuses an empty or damaged folder before any lock file is made
+    with dataset_lock(path):  # re-entrant: merged_storage takes it too
+        storage = merged_storage(path)  # (re)built if the episodes changed meanwhile
+        indices = json.loads((path / BUFFER / "episodes.json").read_text())
+        if cache.exists() and tag.exists() and json.loads(tag.read_text()) == indices:
+            return load_stats(cache)
+        data = storage[: len(storage)].select(ACTION, STATE)  # memory-mapped
+        stats = compute_stats(data)
+        save_stats(stats, cache)
+        write_json_atomic(tag, indices)
     return stats
 
 

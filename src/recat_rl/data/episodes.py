@@ -6,6 +6,7 @@ Layout of a dataset folder ``DIR``::
     DIR/episodes/000007/         one episode: a ``LazyMemmapStorage`` dump (TED layout, [T])
     DIR/buffer/                  all episodes back to back (a ``LazyMemmapStorage`` dump)
     DIR/stats.json               normalization statistics of the merged buffer
+    DIR/.lock                    the dataset lock (``filelock``): appends and buffer rebuilds
 
 Every step row holds the VLA keys ``("observation", "image", <camera>)``,
 ``("observation", "state")``, ``"language_instruction"``, ``"action"``, the ``"episode"``
@@ -20,6 +21,17 @@ Crash safety: an episode is written to ``episodes/.tmp-<index>`` and renamed int
 ``os.replace``. A folder without its manifest entry (a crash between the two writes) is
 adopted on the next run; leftover ``.tmp-*`` folders are deleted.
 
+Concurrency: appends (episode + manifest) and rebuilds of ``DIR/buffer`` hold the dataset lock
+(:func:`dataset_lock`), so a reader never sees a half-built buffer; a rebuild is written into
+a fresh ``.tmp-buffer-*`` folder and swapped in by renames under the lock.
+
+Integrity: before a memmap folder is mapped, :func:`check_storage` compares the size of every
+``.memmap`` file with the shape and dtype in its ``meta.json`` (and the row count in
+``storage_metadata.json``); a missing, truncated or unreadable file raises
+:class:`DamagedDataError` naming it. A damaged episode is never read (torch would read the
+missing rows as zeros and extend the file back to its full size); ``recat-rl collect
+--repair`` re-collects it from its recorded seed. A damaged merged buffer is rebuilt.
+
 Examples:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
@@ -31,26 +43,124 @@ Examples:
     torch.Size([3, 8])
     >>> finished_episodes(root)
     [0]
+    >>> with open(episode_dir(root, 0) / "action.memmap", "r+b") as f:
+    ...     _ = f.truncate(40)
+    >>> read_episode(root, 0)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    recat_rl.data.episodes.DamagedDataError: .../000000/action.memmap: 40 bytes, expected 96 (shape [3, 8], torch.float32)...
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import torch
+from filelock import FileLock
 from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes"
 BUFFER = "buffer"
+LOCK = ".lock"
+STORAGE_META = "storage_metadata.json"
+REPAIR_HINT = "rerun `recat-rl collect` on this folder with its options and --repair"
+
+
+class DamagedDataError(ValueError):
+    """A stored episode or buffer is missing a file, truncated or unreadable; names the file."""
 
 
 def episode_dir(root: str | os.PathLike, index: int) -> Path:
+    """``root/episodes/<index, 6 digits>``."""
     return Path(root) / EPISODES / f"{index:06d}"
+
+
+def dataset_lock(root: str | os.PathLike, name: str = LOCK) -> FileLock:
+    """An inter-process lock file of a dataset folder: ``root/.lock`` (held by appends and
+    merged-buffer rebuilds; re-entrant within a process) or another ``name``.
+    ``with lock:`` waits for it; ``with lock.acquire(timeout=0):`` fails at once if held."""
+    return FileLock(Path(root).resolve() / name, is_singleton=True)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: object) -> None:
+    """Write ``obj`` as JSON to ``path`` through a unique temporary file, fsync and
+    ``os.replace`` (a reader sees the old or the new file, never a part)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _read_json(path: Path) -> object:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise DamagedDataError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DamagedDataError(f"{path}: not valid JSON ({err})") from err
+
+
+def _check_tensordict_folder(folder: Path, rows: int) -> None:
+    meta = _read_json(folder / "meta.json")
+    if not isinstance(meta, dict):
+        raise DamagedDataError(f"{folder / 'meta.json'}: expected a JSON object")
+    for key, entry in meta.items():
+        if not isinstance(entry, dict):
+            continue
+        if entry.get("type") in ("TensorDict", "NonTensorStack"):
+            if entry["type"] == "TensorDict":
+                _check_tensordict_folder(folder / key, rows)
+            elif not (folder / key / "meta.json").is_file():
+                raise DamagedDataError(f"{folder / key / 'meta.json'}: missing")
+            continue
+        if "shape" not in entry or "dtype" not in entry or entry.get("is_nested"):
+            continue
+        shape, path = entry["shape"], folder / f"{key}.memmap"
+        dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."), None)
+        if not isinstance(dtype, torch.dtype) or not shape or shape[0] != rows:
+            raise DamagedDataError(
+                f"{folder / 'meta.json'}: entry {key!r} has shape {shape} and dtype "
+                f"{entry['dtype']}; expected {rows} rows of a torch dtype"
+            )
+        expected = math.prod(shape) * dtype.itemsize
+        size = path.stat().st_size if path.is_file() else None
+        if size != expected:
+            found = "missing" if size is None else f"{size} bytes"
+            raise DamagedDataError(f"{path}: {found}, expected {expected} (shape {shape}, {dtype})")
+
+
+def check_storage(folder: str | os.PathLike) -> int:
+    """Check a dumped ``LazyMemmapStorage`` folder without mapping it; return its row count.
+
+    Raises :class:`DamagedDataError` naming the first missing, truncated or unreadable file.
+    """
+    folder = Path(folder)
+    meta = _read_json(folder / STORAGE_META)
+    rows = meta.get("len") if isinstance(meta, dict) else None
+    if not isinstance(rows, int) or rows < 1:
+        raise DamagedDataError(f"{folder / STORAGE_META}: expected a positive 'len', got {meta}")
+    _check_tensordict_folder(folder, rows)
+    return rows
 
 
 def _dump(td: TensorDictBase, folder: Path) -> None:
@@ -60,11 +170,10 @@ def _dump(td: TensorDictBase, folder: Path) -> None:
 
 
 def load_storage(folder: str | os.PathLike) -> LazyMemmapStorage:
-    """A ``LazyMemmapStorage`` mapped onto a dumped folder (no copy)."""
+    """A ``LazyMemmapStorage`` mapped onto a dumped folder (no copy), checked first
+    (:func:`check_storage`)."""
     folder = Path(folder)
-    with open(folder / "storage_metadata.json") as f:
-        length = json.load(f)["len"]
-    storage = LazyMemmapStorage(length, scratch_dir=folder)
+    storage = LazyMemmapStorage(check_storage(folder), scratch_dir=folder)
     storage.loads(folder)
     return storage
 
@@ -73,8 +182,8 @@ def write_episode(
     root: str | os.PathLike, index: int, td: TensorDictBase, meta: dict | None = None
 ) -> None:
     """Write one episode ``[T]`` (and ``meta``: file name -> JSON object) atomically."""
-    if td.batch_dims != 1:
-        raise ValueError(f"td: expected one episode with batch_size [T], got {list(td.shape)}")
+    if td.batch_dims != 1 or td.shape[0] < 1:
+        raise ValueError(f"td: expected one episode with batch_size [T >= 1], got {list(td.shape)}")
     final = episode_dir(root, index)
     if final.exists():
         raise ValueError(f"index: episode {index} already exists at {final}")
@@ -87,8 +196,16 @@ def write_episode(
     os.rename(tmp, final)
 
 
+def remove_episode(root: str | os.PathLike, index: int) -> None:
+    """Delete a stored episode (renamed out of the finished set first, then removed)."""
+    final = episode_dir(root, index)
+    doomed = final.parent / f".tmp-removed-{index:06d}"
+    os.rename(final, doomed)
+    shutil.rmtree(doomed)
+
+
 def read_episode(root: str | os.PathLike, index: int) -> TensorDictBase:
-    """One stored episode ``[T]``."""
+    """One stored episode ``[T]`` (:class:`DamagedDataError` if it is damaged)."""
     storage = load_storage(episode_dir(root, index))
     return storage.get(torch.arange(len(storage)))
 
@@ -101,6 +218,17 @@ def finished_episodes(root: str | os.PathLike) -> list[int]:
     return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())
 
 
+def damaged_episodes(root: str | os.PathLike) -> dict[int, str]:
+    """``{index: what is wrong}`` for every finished episode that fails :func:`check_storage`."""
+    damaged = {}
+    for index in finished_episodes(root):
+        try:
+            check_storage(episode_dir(root, index))
+        except DamagedDataError as err:
+            damaged[index] = str(err)
+    return damaged
+
+
 def remove_partial(root: str | os.PathLike) -> list[str]:
     """Delete leftover ``.tmp-*`` episode folders of an interrupted run; return their names."""
     folder = Path(root) / EPISODES
@@ -111,57 +239,88 @@ def remove_partial(root: str | os.PathLike) -> list[str]:
 
 
 def read_manifest(root: str | os.PathLike) -> dict | None:
+    """The manifest of a dataset folder (``None`` when there is none yet)."""
     path = Path(root) / MANIFEST
     if not path.exists():
         return None
-    with open(path) as f:
-        return json.load(f)
+    manifest = _read_json(path)
+    if not isinstance(manifest, dict) or "episodes" not in manifest:
+        raise DamagedDataError(f"{path}: not a dataset manifest (no 'episodes' entry)")
+    return manifest
 
 
 def write_manifest(root: str | os.PathLike, manifest: dict) -> None:
-    """Rewrite the manifest atomically (temporary file + ``os.replace``)."""
-    path = Path(root) / MANIFEST
-    tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(manifest, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Rewrite the manifest atomically (:func:`write_json_atomic`)."""
+    write_json_atomic(Path(root) / MANIFEST, manifest)
+
+
+def _check_episodes(root: str | os.PathLike, indices: list[int]) -> list[int]:
+    lengths = []
+    for index in indices:
+        try:
+            lengths.append(check_storage(episode_dir(root, index)))
+        except DamagedDataError as err:
+            raise DamagedDataError(f"episode {index} is damaged: {err}; {REPAIR_HINT}") from err
+    return lengths
 
 
 def merge_episodes(root: str | os.PathLike, indices: list[int]) -> Path:
-    """Write the listed episodes back to back into ``DIR/buffer`` (atomically); return it."""
+    """Write the listed episodes back to back into ``DIR/buffer``; return it.
+
+    The buffer is built in a fresh ``.tmp-buffer-*`` folder and renamed into place; the
+    caller holds :func:`dataset_lock` (as :func:`merged_storage` does).
+    """
     if not indices:
         raise ValueError(f"indices: no finished episodes under {root}")
-    lengths = [len(load_storage(episode_dir(root, i))) for i in indices]
-    final = Path(root) / BUFFER
-    tmp = Path(root) / f".tmp-{BUFFER}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    storage = LazyMemmapStorage(sum(lengths), scratch_dir=tmp)
-    start = 0
-    for index, length in zip(indices, lengths, strict=True):  # one episode in memory at a time
-        storage.set(torch.arange(start, start + length), read_episode(root, index))
-        start += length
-    storage.dumps(tmp)
-    with open(tmp / "episodes.json", "w") as f:
-        json.dump(indices, f)
-    old = Path(root) / f".old-{BUFFER}"
-    if final.exists():
-        os.rename(final, old)
-    os.rename(tmp, final)
+    root = Path(root)
+    lengths = _check_episodes(root, indices)
+    for stale in [*root.glob(f".tmp-{BUFFER}*"), *root.glob(f".old-{BUFFER}*")]:
+        shutil.rmtree(stale, ignore_errors=True)  # left by a killed rebuild (we hold the lock)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{BUFFER}-", dir=root))
+    try:
+        storage = LazyMemmapStorage(sum(lengths), scratch_dir=tmp)
+        start = 0
+        for index, length in zip(indices, lengths, strict=True):  # one episode in memory at once
+            storage.set(torch.arange(start, start + length), read_episode(root, index))
+            start += length
+        storage.dumps(tmp)
+        with open(tmp / "episodes.json", "w") as f:
+            json.dump(indices, f)
+        final = root / BUFFER
+        old = Path(tempfile.mkdtemp(prefix=f".old-{BUFFER}-", dir=root))
+        if final.exists():
+            os.rename(final, old / BUFFER)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     shutil.rmtree(old, ignore_errors=True)
     return final
 
 
+def _merged_indices(buffer: Path) -> list[int] | None:
+    """The episodes an intact merged buffer holds; ``None`` when it is missing or damaged."""
+    try:
+        merged = _read_json(buffer / "episodes.json")
+        check_storage(buffer)
+    except DamagedDataError:
+        return None
+    return merged
+
+
 def merged_storage(root: str | os.PathLike) -> LazyMemmapStorage:
-    """The merged buffer's storage (memory-mapped), rebuilt first if the episodes changed."""
+    """The merged buffer's storage (memory-mapped), rebuilt first if the episodes changed or the
+    buffer is damaged; a damaged episode is a :class:`DamagedDataError` naming it.
+
+    Holds :func:`dataset_lock` while checking, rebuilding and mapping, so that concurrent
+    readers and a running ``collect`` never see each other's half-written files.
+    """
     buffer = Path(root) / BUFFER
-    indices = finished_episodes(root)
-    merged = None
-    if (buffer / "episodes.json").exists():
-        with open(buffer / "episodes.json") as f:
-            merged = json.load(f)
-    if merged != indices:
-        merge_episodes(root, indices)
-    return load_storage(buffer)
+    if not finished_episodes(root):
+        raise ValueError(f"path: no finished episodes under {root}")
+    with dataset_lock(root):
+        indices = finished_episodes(root)
+        _check_episodes(root, indices)
+        if _merged_indices(buffer) != indices:
+            merge_episodes(root, indices)
+        return load_storage(buffer)

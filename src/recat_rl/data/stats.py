@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from recat_rl.data.episodes import write_json_atomic
 from recat_rl.keys import ACTION, STATE
 
 DEFAULT_KEYS: tuple[NestedKey, ...] = (ACTION, STATE)
@@ -59,8 +60,8 @@ def compute_stats(
 
 
 def save_stats(stats: dict[str, dict[str, torch.Tensor]], path: str | os.PathLike) -> None:
-    with open(path, "w") as f:
-        json.dump({k: {s: v.tolist() for s, v in d.items()} for k, d in stats.items()}, f)
+    """Write statistics as JSON lists (atomically), readable by :func:`load_stats`."""
+    write_json_atomic(path, {k: {s: v.tolist() for s, v in d.items()} for k, d in stats.items()})
 
 
 def load_stats(path: str | os.PathLike) -> dict[str, dict[str, torch.Tensor]]:
