@@ -4,7 +4,12 @@
 table of every method on the memory tasks, ``--quick`` for 2 CPU cores, see
 :mod:`recat_rl.study`) and ``rules`` (the update-rule self-check) are built in; any other name runs ``benchmarks/<name>.py`` of a source checkout
 (for example ``recat-rl bench memory_rules --quick``), which writes
-``benchmarks/results/<name>.json``.
+``benchmarks/results/<name>.json``. The ``benchmarks/`` folder is the one of the source
+checkout this package is imported from, so the command works from any directory.
+
+Examples:
+    >>> benchmarks_dir().name, (benchmarks_dir() / "_common.py").exists()
+    ('benchmarks', True)
 """
 
 from __future__ import annotations
@@ -20,12 +25,20 @@ BUILT_IN = {
 }
 
 
+def benchmarks_dir() -> Path:
+    """``benchmarks/`` of the source checkout holding this package (``src/recat_rl/..``)."""
+    return Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _scripts() -> list[str]:
+    return sorted(p.stem for p in benchmarks_dir().glob("[!_]*.py"))
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(argv or [])
     if not argv or argv[0] in ("-h", "--help"):
-        found = sorted(p.stem for p in Path("benchmarks").glob("[!_]*.py"))
         print(__doc__)
-        print("available:", ", ".join(sorted(BUILT_IN) + found))
+        print("available:", ", ".join(sorted(BUILT_IN) + _scripts()))
         return 0
     name, rest = argv[0], argv[1:]
     if name in BUILT_IN:
@@ -33,13 +46,12 @@ def main(argv: list[str] | None = None) -> int:
 
         module, func = BUILT_IN[name].split(":")
         return int(getattr(importlib.import_module(module), func)(rest) or 0)
-    script = Path("benchmarks") / f"{name}.py"
+    script = benchmarks_dir() / f"{name}.py"
     if not script.exists():
-        known = sorted(BUILT_IN) + sorted(p.stem for p in Path("benchmarks").glob("[!_]*.py"))
-        print(
-            f"recat-rl bench: unknown benchmark {name!r}; expected one of {known}", file=sys.stderr
+        raise ValueError(
+            f"unknown benchmark {name!r}; expected one of {sorted(BUILT_IN) + _scripts()} "
+            f"(scripts of {benchmarks_dir()})"
         )
-        return 2
     sys.argv = [str(script), *rest]
     sys.path.insert(0, str(script.parent))
     runpy.run_path(str(script), run_name="__main__")

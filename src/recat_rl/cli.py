@@ -3,14 +3,27 @@
 Each subcommand lives in its own module that exposes ``main(argv: list[str]) -> int`` (parsing
 its own typed config with ``tyro``); this file only dispatches, so adding a command is one line.
 
+Errors are answered here, the same way for every command: bad input (``ValueError``,
+``FileNotFoundError``, raised by the library's checks) is one line on stderr and exit status 2;
+a full disk (``OSError`` ``ENOSPC``) and a diverging run (``FloatingPointError``) are one line
+and status 1. Anything else is a bug and keeps its traceback.
+
 Examples:
     >>> main(["--help"])  # doctest: +ELLIPSIS
     usage: recat-rl ...
     0
+    >>> import contextlib, io
+    >>> err = io.StringIO()
+    >>> with contextlib.redirect_stderr(err):
+    ...     main(["collect", "--episodes", "0"])
+    2
+    >>> print(err.getvalue().strip())
+    recat-rl collect: episodes: expected a positive int, got 0
 """
 
 from __future__ import annotations
 
+import errno
 import importlib
 import logging
 import sys
@@ -51,7 +64,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its per-buffer INFO lines
     module, func = COMMANDS[name][0].split(":")
-    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    try:
+        return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        return _fail(name, err, 2)
+    except FloatingPointError as err:
+        return _fail(name, err, 1)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        return _fail(name, f"disk full: {err.strerror or err}", 1)
+
+
+def _fail(name: str, err: object, status: int) -> int:
+    print(f"recat-rl {name}: {err}", file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ continues where it stopped.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import tyro
@@ -40,12 +39,7 @@ def _cli(argv: list[str] | None, prog: str) -> StudyConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = _cli(argv, "recat-rl demo")
-    try:
-        run_study(cfg)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"recat-rl demo: {err}", file=sys.stderr)
-        return 2
+    run_study(_cli(argv, "recat-rl demo"))  # input errors: one line, from recat_rl.cli
     return 0
 
 

@@ -7,13 +7,14 @@ Examples:
 """
 
 from recat_rl.data.collect import CollectConfig, collect
-from recat_rl.data.dataset import dataset_stats, load_demonstrations
+from recat_rl.data.dataset import dataset_identity, dataset_stats, load_demonstrations
 from recat_rl.data.stats import compute_stats, load_stats, normalize, unnormalize
 
 __all__ = [
     "CollectConfig",
     "collect",
     "compute_stats",
+    "dataset_identity",
     "dataset_stats",
     "load_demonstrations",
     "load_stats",

@@ -17,6 +17,7 @@ Examples:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -27,9 +28,11 @@ from torchrl.envs.transforms import NextStateReconstructor
 
 from recat_rl.data.episodes import (
     BUFFER,
+    MANIFEST,
     dataset_lock,
     finished_episodes,
     merged_storage,
+    read_manifest,
     write_json_atomic,
 )
 from recat_rl.data.stats import compute_stats, load_stats, save_stats
@@ -37,6 +40,29 @@ from recat_rl.keys import ACTION, STATE
 
 EPISODE_KEY = "episode"
 CAMERAS = ("side", "wrist")
+
+
+def dataset_identity(path: str | os.PathLike) -> dict:
+    """What a training run records of its dataset: ``{"task", "manifest_sha256", "episodes"}``
+    (the hash of ``manifest.json``'s canonical JSON: task, env options, seed and every episode).
+
+    Examples:
+        >>> dataset_identity("/nonexistent")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: data: /nonexistent has no manifest.json (not a folder of recat-rl collect)
+    """
+    manifest = read_manifest(path)
+    if manifest is None:
+        raise FileNotFoundError(
+            f"data: {path} has no {MANIFEST} (not a folder of recat-rl collect)"
+        )
+    canonical = json.dumps(manifest, sort_keys=True, separators=(",", ":"))
+    return {
+        "task": manifest.get("task"),
+        "manifest_sha256": hashlib.sha256(canonical.encode()).hexdigest(),
+        "episodes": len(manifest["episodes"]),
+    }
 
 
 def dataset_stats(path: str | os.PathLike) -> dict:

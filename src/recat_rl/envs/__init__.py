@@ -3,9 +3,10 @@ Markovian pick-and-place control, with scripted experts and TorchRL env factorie
 
 Importing this package registers the gymnasium ids ``recat_rl/Count-v0``,
 ``recat_rl/Timer-v0``, ``recat_rl/Recall-v0`` and ``recat_rl/PickPlace-v0`` (when gymnasium
-is installed). PyBullet is imported only when a task is used (``make_env``, ``make_expert``,
-the task modules), so modules of this package that do not need it (e.g. ``cue_recall``) import
-without the ``sim`` extra. ``make_env``, ``base_task`` and ``make_expert`` also serve ManiSkill3
+is installed). The task modules need PyBullet (the ``sim`` extra); modules of this package that
+do not (e.g. ``cue_recall``) import without it. When PyBullet is installed it is imported here,
+with the ``pybullet build time: ...`` line it prints (from C, to stderr) on every import sent to
+``/dev/null``, so that no command prints it. ``make_env``, ``base_task`` and ``make_expert`` also serve ManiSkill3
 tasks, named ``maniskill:<env id>`` (:mod:`recat_rl.envs.maniskill`, the ``maniskill`` extra).
 
 Examples:
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
+import sys
 from typing import Any
 
 _LAZY = {
@@ -27,6 +30,24 @@ _LAZY = {
     "register": "recat_rl.envs.registry",
     "TaskEnvFactory": "recat_rl.envs.torchrl_env",
 }
+
+
+def _import_pybullet_quietly() -> None:
+    """Import pybullet with file descriptor 2 on ``/dev/null`` (its banner is a C fprintf)."""
+    if "pybullet" in sys.modules or importlib.util.find_spec("pybullet") is None:
+        return
+    sys.stderr.flush()
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        importlib.import_module("pybullet")
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+_import_pybullet_quietly()
 
 if importlib.util.find_spec("gymnasium") is not None:
     from recat_rl.envs.registry import register

@@ -38,6 +38,8 @@ Examples:
 from __future__ import annotations
 
 import abc
+import string
+import warnings
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -104,13 +106,16 @@ class PandaTaskEnv(gym.Env, abc.ABC):
                         ),
                     }
                 ),
-                "language_instruction": gym.spaces.Text(256, min_length=1),
+                "language_instruction": gym.spaces.Text(
+                    256, min_length=1, charset=string.printable
+                ),
             }
         )
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
         self.client = p.connect(p.DIRECT)
         self.arm: Panda | None = None
         self.t = 0
+        self._ended = False
 
     # -- task hooks ----------------------------------------------------------------------------
     @abc.abstractmethod
@@ -182,6 +187,8 @@ class PandaTaskEnv(gym.Env, abc.ABC):
 
     # -- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if self.client is None:
+            raise RuntimeError(f"reset: the {self.task} env is closed; make a new one")
         super().reset(seed=seed)
         options = dict(options or {})
         instruction = options.pop("instruction", None) or self.default_instruction
@@ -197,6 +204,7 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         self.arm = Panda(c)
         self.arm.reset(HOME, MAX_WIDTH)
         self.t = 0
+        self._ended = False
         self.build_scene(options)
         if options:
             raise ValueError(f"options: unknown keys {sorted(options)} for task {self.task!r}")
@@ -205,6 +213,19 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         return self._observation(), self._info()
 
     def step(self, action):
+        """One control step. Stepping a closed env, or before ``reset``, is a ``RuntimeError``;
+        stepping after the episode ended (terminated or truncated) warns: call ``reset``."""
+        if self.client is None:
+            raise RuntimeError(f"step: the {self.task} env is closed; make a new one")
+        if self.arm is None:
+            raise RuntimeError(f"step: call reset() before step() on the {self.task} env")
+        if self._ended:
+            warnings.warn(
+                f"step: the {self.task} episode has ended (terminated or truncated); "
+                "call reset() before stepping again",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         self.arm.command(action)
         for _ in range(self.substeps):
             self.arm.track(1.0 / SIM_HZ)
@@ -215,10 +236,13 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         terminated = bool(self.update_stage())
         truncated = self.t >= self.max_steps and not terminated
         reward = 1.0 if (terminated and self.success) else 0.0
+        self._ended = terminated or truncated
         return self._observation(), reward, terminated, truncated, self._info()
 
     def render(self) -> np.ndarray:
         """The side camera as ``[H, W, 3]`` uint8 (gymnasium's ``rgb_array``)."""
+        if self.client is None:
+            raise RuntimeError(f"render: the {self.task} env is closed; make a new one")
         return side_image(self.client, self.image_size).transpose(1, 2, 0)
 
     def close(self) -> None:

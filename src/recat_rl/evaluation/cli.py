@@ -9,7 +9,6 @@ Writes ``eval_info.json``, ``eval.md``, ``stages.png`` and ``videos/`` under ``-
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 
 import tyro
@@ -77,11 +76,7 @@ def _run_dir(path: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(EvalConfig, args=argv, prog="recat-rl eval", description=__doc__)
-    try:
-        aggregated = run(config)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"recat-rl eval: {err}", file=sys.stderr)
-        return 2
+    aggregated = run(config)
     for task, block in aggregated["tasks"].items():
         print(f"{task}: success {block['success_rate']:.0%} over {block['episodes']} episodes")
     return 0

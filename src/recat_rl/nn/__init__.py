@@ -19,6 +19,7 @@ Examples:
 from __future__ import annotations
 
 import importlib
+import math
 
 import torch
 from torch import nn
@@ -80,9 +81,24 @@ def match_width(rule: str, d_model: int, param_budget: int, **options) -> dict:
     return {**options, key: best}
 
 
+def _check_options(**options) -> None:
+    for name, value in options.items():
+        if isinstance(value, bool) or value is None or isinstance(value, str):
+            continue
+        if isinstance(value, int) and value < 1:
+            raise ValueError(f"{name}: expected a positive int, got {value}")
+        if isinstance(value, float) and not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}: expected a positive finite float, got {value}")
+
+
 def build_mixer(rule: str, d_model: int, *, param_budget: int | None = None, **options) -> Mixer:
     """Build the mixer for ``rule`` (``mamba2``, ``mamba3``, ``gated_deltanet``,
-    ``gated_deltanet2``, ``attention``, and ``lstm`` / ``gru`` for comparison); with ``param_budget``, at a matched parameter count."""
+    ``gated_deltanet2``, ``attention``, and ``lstm`` / ``gru`` for comparison); with ``param_budget``, at a matched parameter count.
+
+    ``d_model``, ``param_budget`` and every int option (``d_state``, ``num_heads`` ...) must be
+    positive, every float option positive and finite: ``d_state=0`` is a ``ValueError``, not a
+    memory with an empty state."""
+    _check_options(d_model=d_model, param_budget=param_budget, **options)
     if param_budget is not None:
         options = match_width(rule, d_model, param_budget, **options)
     return mixer_class(rule)(d_model, **options)

@@ -42,6 +42,45 @@ POLICIES = ("recat", "diffusion")
 DEFAULT_ACTION_DIM, DEFAULT_STATE_DIM, DEFAULT_CAMERAS = 8, 8, ("side", "wrist")
 
 
+def check_policy_fields(config: PolicyConfig) -> None:
+    """Refuse degenerate field values of a :class:`PolicyConfig` (``ValueError`` naming the
+    field): counts and sizes must be positive ints (or ``None`` where optional),
+    ``memory_dropout`` in ``[0, 1)``, ``cameras`` a tuple of distinct names (not a string).
+
+    Examples:
+        >>> PolicyConfig(cameras="side")
+        Traceback (most recent call last):
+        ...
+        ValueError: cameras: expected a tuple of camera names, got the string 'side' (write ('side',))
+        >>> PolicyConfig(d_state=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: d_state: expected a positive int or None, got 0
+    """
+    optional = ("d_state", "action_dim", "state_dim", "image_size", "decoder_steps")
+    required = ("memory_blocks", "history_window", "history_stride", "retrieval_capacity")
+    for name in (*optional, *required, "retrieval_every", "execute", "num_steps"):
+        value = getattr(config, name)
+        if value is None and name in optional:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            hint = " or None" if name in optional else ""
+            raise ValueError(f"{name}: expected a positive int{hint}, got {value!r}")
+    dropout = config.memory_dropout
+    if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
+        raise ValueError(f"memory_dropout: expected a float in [0, 1), got {dropout!r}")
+    cameras = config.cameras
+    if isinstance(cameras, str):
+        raise ValueError(
+            f"cameras: expected a tuple of camera names, got the string {cameras!r} "
+            f"(write ({cameras!r},))"
+        )
+    if cameras is not None and (
+        not all(isinstance(c, str) and c for c in cameras) or len(set(cameras)) != len(cameras)
+    ):
+        raise ValueError(f"cameras: expected distinct non-empty names, got {cameras!r}")
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """What builds a :class:`ReCATPolicy` (saved with every checkpoint).
@@ -101,6 +140,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if isinstance(self.memory, bool):  # the field was a bool before the memory kinds
             object.__setattr__(self, "memory", "recat" if self.memory else "none")
+        check_policy_fields(self)
         if self.policy not in POLICIES:
             raise ValueError(f"policy: unknown {self.policy!r}; expected one of {list(POLICIES)}")
         if self.memory not in MEMORY_KINDS:
@@ -263,6 +303,8 @@ class ImitationConfig:
     train: TrainConfig = field(default_factory=lambda: TrainConfig(batch_size=4))
     resume: bool = False
     """continue the latest checkpoint of train.out_dir"""
+    allow_other_data: bool = False
+    """with resume: continue on a dataset other than the run's (another task or manifest)"""
 
 
 def train(config: ImitationConfig) -> dict:
