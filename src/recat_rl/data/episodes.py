@@ -127,11 +127,13 @@ def _check_tensordict_folder(folder: Path, rows: int) -> None:
     for key, entry in meta.items():
         if not isinstance(entry, dict):
             continue
-        if entry.get("type") in ("TensorDict", "NonTensorStack"):
-            if entry["type"] == "TensorDict":
-                _check_tensordict_folder(folder / key, rows)
-            elif not (folder / key / "meta.json").is_file():
-                raise DamagedDataError(f"{folder / key / 'meta.json'}: missing")
+        if entry.get("type") == "TensorDict":
+            _check_tensordict_folder(folder / key, rows)
+            continue
+        if entry.get("type") == "NonTensorStack":  # the strings are in its own meta.json
+            data = _read_json(folder / key / "meta.json")
+            if not isinstance(data, dict) or len(data.get("data", ())) != rows:
+                raise DamagedDataError(f"{folder / key / 'meta.json'}: expected {rows} entries")
             continue
         if "shape" not in entry or "dtype" not in entry or entry.get("is_nested"):
             continue

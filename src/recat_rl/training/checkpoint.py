@@ -44,6 +44,8 @@ from typing import NamedTuple
 import torch
 from safetensors.torch import load_file, save_file
 
+from recat_rl.data.episodes import write_json_atomic  # re-exported: the one atomic JSON writer
+
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 MODEL = "model.safetensors"
@@ -72,18 +74,6 @@ class Checkpoint(NamedTuple):
     state_dict: dict[str, torch.Tensor]
     config: dict
     trainer_state: dict
-
-
-def write_json_atomic(path: str | os.PathLike, obj: object) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f"{TMP}{path.name}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def _fsync_dir(folder: Path) -> None:
