@@ -69,9 +69,9 @@ class Sizes:
 
     episodes: int = 6
     kill_collect: int = 5
-    kill_train: int = 5
+    kill_train: int = 4
     train_steps: int = 8
-    damage: int = 12
+    damage: int = 10
     concurrent_episodes: int = 6
     readers: int = 2
 

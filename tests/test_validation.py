@@ -133,7 +133,7 @@ def test_policy_config_refuses_degenerate_fields(fields, match):
 def test_degenerate_cli_option_is_refused_before_the_run_exists(pick, tmp_path, capsys):
     run = tmp_path / "run"
     with pytest.raises(SystemExit) as exc:  # tyro reports the PolicyConfig check as a parse error
-        train(pick, run, "--policy.d-state", "0")
+        train(pick, run, "--policy.d-state", "0", "--train.steps", "1")
     assert exc.value.code == 2
     assert "d_state: expected a positive int or None, got 0" in capsys.readouterr().err
     assert not run.exists()
