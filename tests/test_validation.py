@@ -162,7 +162,8 @@ def test_divergent_run_ends_with_one_line(pick, tmp_path, capsys):
 def test_bench_lists_the_checkout_scripts_from_any_directory(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["bench", "--help"]) == 0
-    assert "memory_rules" in capsys.readouterr().out
+    available = capsys.readouterr().out.strip().splitlines()[-1]
+    assert available.startswith("available:") and "memory_rules" in available
     assert main(["bench", "no_such_benchmark"]) == 2
     assert "unknown benchmark 'no_such_benchmark'" in capsys.readouterr().err
 
