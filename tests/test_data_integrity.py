@@ -147,3 +147,24 @@ with dataset_lock(sys.argv[1]):
 def test_dataset_lock_is_reentrant_in_a_process(tmp_path):
     with dataset_lock(tmp_path), dataset_lock(tmp_path):
         pass
+
+
+def test_full_disk_is_an_error_message_not_sigbus(tmp_path):
+    """On a 400 KiB tmpfs (needs root, as in CI): the episodes that fit are kept, then a clear
+    ``ENOSPC`` error instead of a SIGBUS in the middle of a memory-mapped write."""
+    small = tmp_path / "small"
+    small.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(small)])
+    if mounted.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        cmd = [sys.executable, "-m", "recat_rl.cli", "collect", "--task", "pick_place"]
+        cmd += ["--episodes", "20", "--out", str(small / "d"), "--image-size", "16"]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+        done = subprocess.run([*cmd, "--no-progress"], capture_output=True, text=True, env=env)
+        assert done.returncode == 1, done.stderr
+        assert done.stderr.startswith("recat-rl collect: disk full: ") and "free" in done.stderr
+        kept = finished_episodes(small / "d")
+        assert kept and all(len(read_episode(small / "d", i)) > 0 for i in kept)
+    finally:
+        subprocess.run(["umount", str(small)])

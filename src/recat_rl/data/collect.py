@@ -31,11 +31,9 @@ Examples:
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import os
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +55,7 @@ from recat_rl.data.episodes import (
     read_manifest,
     remove_episode,
     remove_partial,
+    require_free_space,
     write_episode,
     write_manifest,
 )
@@ -147,16 +146,6 @@ def _adopt_orphans(root: Path, manifest: dict) -> None:
     manifest["next_attempt"] = max([manifest["next_attempt"], *(a + 1 for a in attempts)])
 
 
-def _check_free_space(root: Path, needed: int) -> None:
-    free = shutil.disk_usage(root).free
-    if free < needed:
-        raise OSError(
-            errno.ENOSPC,
-            f"out: {root} has {free / 2**20:.1f} MiB free, the next episode needs about "
-            f"{needed / 2**20:.1f} MiB; free some space and rerun the same command (it resumes)",
-        )
-
-
 def _rerecord(root: Path, env, entry: dict) -> None:
     """Replace episode ``entry["index"]`` by a new run of its attempt (same seed)."""
     td = run_expert_episode(env, entry["seed"])
@@ -226,7 +215,7 @@ def _collect(root: Path, config: CollectConfig, header: dict, env, on_episode) -
     needed = 0
     try:
         while len(manifest["episodes"]) < config.episodes:
-            _check_free_space(root, 2 * needed)  # the episode, then its copy in the buffer
+            require_free_space(root, 2 * needed, "the next episode")  # and its buffer copy
             attempt = manifest["next_attempt"]
             meta = {"index": len(manifest["episodes"]), "attempt": attempt}
             meta["seed"] = config.seed + attempt

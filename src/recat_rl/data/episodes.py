@@ -53,6 +53,7 @@ Examples:
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -163,6 +164,18 @@ def check_storage(folder: str | os.PathLike) -> int:
         raise DamagedDataError(f"{folder / STORAGE_META}: expected a positive 'len', got {meta}")
     _check_tensordict_folder(folder, rows)
     return rows
+
+
+def require_free_space(folder: str | os.PathLike, needed: int, what: str) -> None:
+    """Raise ``OSError(ENOSPC)`` unless ``folder``'s file system has ``needed`` bytes free:
+    memory-mapped writes on a full disk kill the process with SIGBUS instead of raising."""
+    free = shutil.disk_usage(folder).free
+    if free < needed:
+        raise OSError(
+            errno.ENOSPC,
+            f"{folder} has {free / 2**20:.1f} MiB free, {what} needs about "
+            f"{needed / 2**20:.1f} MiB; free some space and rerun the same command (it resumes)",
+        )
 
 
 def _dump(td: TensorDictBase, folder: Path) -> None:
@@ -276,6 +289,8 @@ def merge_episodes(root: str | os.PathLike, indices: list[int]) -> Path:
         raise ValueError(f"indices: no finished episodes under {root}")
     root = Path(root)
     lengths = _check_episodes(root, indices)
+    sizes = [p.stat().st_size for i in indices for p in episode_dir(root, i).rglob("*.memmap")]
+    require_free_space(root, sum(sizes), "the merged buffer")
     for stale in [*root.glob(f".tmp-{BUFFER}*"), *root.glob(f".old-{BUFFER}*")]:
         shutil.rmtree(stale, ignore_errors=True)  # left by a killed rebuild (we hold the lock)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{BUFFER}-", dir=root))
