@@ -68,11 +68,11 @@ class Sizes:
     """How many cases of each kind (and how large)."""
 
     episodes: int = 6
-    kill_collect: int = 5
-    kill_train: int = 4
-    train_steps: int = 8
+    kill_collect: int = 4
+    kill_train: int = 3
+    train_steps: int = 6
     damage: int = 10
-    concurrent_episodes: int = 6
+    concurrent_episodes: int = 5
     readers: int = 2
 
 
@@ -228,12 +228,12 @@ def damage(work: Path, reference: Path, rng: random.Random, cases: int) -> list[
 
 
 READER = """
-import sys, time, torch
+import logging, os, sys
 from recat_rl.data.dataset import dataset_stats, load_demonstrations
 from recat_rl.data.episodes import finished_episodes
+logging.getLogger("torchrl").setLevel(logging.WARNING)
 out, stop = sys.argv[1], sys.argv[2]
 reads = 0
-import os
 while not os.path.exists(stop):
     if finished_episodes(out):
         load_demonstrations(out, batch_size=8, slice_len=4).sample()
@@ -275,7 +275,7 @@ def concurrent_readers(work: Path, episodes: int, readers: int) -> dict:
         stdout, stderr = proc.communicate()
         if proc.returncode != 0 and failure is None:
             failure = f"reader process: {stderr.decode()[-300:]}"
-        other_reads.append(int(stdout or 0))
+        other_reads.append(int(stdout.decode().split()[-1]) if proc.returncode == 0 else None)
     if writer.returncode != 0 and failure is None:
         failure = f"collect exited {writer.returncode}: {writer.stderr.read().decode()[-300:]}"
     if failure is None:

@@ -127,12 +127,13 @@ def test_readers_wait_for_the_dataset_lock(three):
     try:
         assert holder.stdout.readline().strip() == b"locked"
         start = time.monotonic()
-        stats = dataset_stats(three)  # blocks until the holder lets go (after 2 s)
+        storage = merged_storage(three)  # blocks until the holder lets go (after 2 s)
         waited = time.monotonic() - start
     finally:
         holder.wait()
     assert waited > 1.0, waited
-    assert stats["action"]["mean"].shape == (8,)
+    assert len(storage) == sum(len(read_episode(three, i)) for i in range(3))
+    assert dataset_stats(three)["action"]["mean"].shape == (8,)
 
 
 HOLD_LOCK = """
