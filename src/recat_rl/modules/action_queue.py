@@ -11,7 +11,9 @@ State (per row, under ``("recat", "queue")``): ``"chunk" [K, d_a]`` the chunk be
 ``"position" []`` the index of the next action to emit (``k`` means "empty"). The module writes
 ``"action"``, ``("vla_action", "chunk")`` (the chunk being executed, for every row),
 ``("recat", "queue", "replanned")`` (bool: this row sampled a new chunk at this step) and the
-updated state under ``"next"``.
+updated state under ``"next"``. An optional ``("recat", "queue", "noise") [K, d_a]`` per row is
+the noise a replanning row samples its chunk from instead of the generator (a server draws it
+from each session's own generator, so that a row's actions do not depend on the other rows).
 
 Examples:
     >>> import torch
@@ -45,6 +47,7 @@ from recat_rl.nn.normalizer import ActionNormalizer
 QUEUE_CHUNK = (*keys.QUEUE, "chunk")
 QUEUE_POSITION = (*keys.QUEUE, "position")
 REPLANNED = (*keys.QUEUE, "replanned")
+QUEUE_NOISE = (*keys.QUEUE, "noise")
 
 
 class ChunkedActionQueue(TensorDictModuleBase):
@@ -148,10 +151,13 @@ class ChunkedActionQueue(TensorDictModuleBase):
             z = td.get(self.z_key)[rows]
             m = td.get(self.m_key)[rows] if self.m_key is not None else None
             g = self.generator if z.device.type == "cpu" else None
-            mask = {}
+            options = {}
             if self.m_valid_key is not None:
-                mask["m_pad"] = ~td.get(self.m_valid_key)[rows]
-            sampled = self.decoder.sample(z, m, num_steps=self.num_steps, generator=g, **mask)
+                options["m_pad"] = ~td.get(self.m_valid_key)[rows]
+            noise = td.get(QUEUE_NOISE, None)
+            if noise is not None:
+                options["noise"] = noise[rows].to(device=z.device, dtype=z.dtype)
+            sampled = self.decoder.sample(z, m, num_steps=self.num_steps, generator=g, **options)
             chunk[rows] = self.normalizer.unnormalize(sampled).to(chunk.dtype)
             position[rows] = 0
             self.decoder_calls += 1

@@ -466,10 +466,12 @@ class FlowMatchingDecoder(nn.Module):
         generator: torch.Generator | None = None,
         *,
         m_pad: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """A normalized chunk ``[B, K, d_a]``: ``num_steps`` Euler steps of the flow from noise
         ``[B, K, d_a]`` drawn from ``generator`` (seed it for a reproducible rollout), on the
-        device and dtype of the parameters. Runs without autograd."""
+        device and dtype of the parameters, or from the given ``noise`` (then nothing is drawn).
+        Runs without autograd."""
         if not isinstance(num_steps, int) or num_steps < 1:
             raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
         z = self._tokens("z", z, None, self.cond_dim)
@@ -477,9 +479,10 @@ class FlowMatchingDecoder(nn.Module):
         z, m = self._context(z, m, B)
         self._check_pad(m_pad, m)
         p = self.output_proj.weight
-        noise = torch.randn(
-            B, self.horizon, self.action_dim, generator=generator, device=p.device, dtype=p.dtype
-        )
+        shape = (B, self.horizon, self.action_dim)
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, device=p.device, dtype=p.dtype)
+        check_shape("noise", noise, shape, ("B", "K", "d_a"))
         return euler_sample(lambda x, tau: self._velocity(x, tau, z, m, m_pad), noise, num_steps)
 
     def num_parameters(self) -> tuple[int, int]:

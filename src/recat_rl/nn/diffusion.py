@@ -175,9 +175,12 @@ class DiffusionDecoder(nn.Module):
         m: torch.Tensor | None = None,
         num_steps: int = 10,
         generator: torch.Generator | None = None,
+        *,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """A normalized chunk ``[B, K, d_a]``: ``num_steps`` DDIM steps (``eta = 0``) from noise
-        drawn from ``generator``, on the device and dtype of the parameters, without autograd."""
+        drawn from ``generator`` (or the given ``noise [B, K, d_a]``), on the device and dtype of
+        the parameters, without autograd."""
         if not isinstance(num_steps, int) or not 1 <= num_steps <= self.num_train_timesteps:
             raise ValueError(
                 f"num_steps: expected an int in [1, T_train={self.num_train_timesteps}], "
@@ -185,14 +188,11 @@ class DiffusionDecoder(nn.Module):
             )
         z = self._cond(z, m, None)
         p = next(self.unet.parameters())
-        x = torch.randn(
-            z.shape[0],
-            self.horizon,
-            self.action_dim,
-            generator=generator,
-            device=p.device,
-            dtype=p.dtype,
-        )
+        shape = (z.shape[0], self.horizon, self.action_dim)
+        x = noise
+        if x is None:
+            x = torch.randn(shape, generator=generator, device=p.device, dtype=p.dtype)
+        check_shape("noise", x, shape, ("B", "K", "d_a"))
         z = z.to(p.dtype)
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(num_steps, device=p.device)

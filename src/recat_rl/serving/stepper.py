@@ -1,0 +1,162 @@
+"""One batched policy step over memory sessions: each session a row with its own state.
+
+:class:`SessionStepper` wraps a chunked policy (:class:`~recat_rl.modules.policy.ChunkedPolicy`:
+``ReCATPolicy`` or ``DiffusionPolicy``). :meth:`SessionStepper.check` turns one wire
+observation into tensors (every camera ``uint8 [3, S, S]``, the state ``float32 [d_p]``,
+finite; anything else is a ``ValueError`` naming the field), so that a bad request is refused
+before it meets other sessions. :meth:`SessionStepper.step` stacks ``n`` sessions into one
+``[n]`` tensordict (observations, instruction, ``is_init`` per row, each row's recurrent state,
+and each row's pre-drawn noise under ``("recat", "queue", "noise")``), runs the policy once in
+sequential mode without autograd, and commits to every session its ``("next", state)`` row.
+Row ``i``'s result therefore depends only on session ``i`` (its state, observation and noise):
+the same session gives the same actions alone or batched, up to the float rounding of batched
+kernels. Nothing is committed when the forward raises.
+
+Examples:
+    >>> import numpy as np, torch
+    >>> from recat_rl.modules.policy import ReCATPolicy
+    >>> from recat_rl.serving.session import SessionStore
+    >>> policy = ReCATPolicy.from_preset("tiny", cameras=("side",))
+    >>> policy.set_normalization({"mean": torch.zeros(8), "std": torch.ones(8)})
+    >>> stepper = SessionStepper(policy)
+    >>> store = SessionStore(max_sessions=2, idle_timeout_s=60.0)
+    >>> a, b = (store.open(stepper.initial_state(), stepper.noise_shape) for _ in range(2))
+    >>> a.reset("pick up the cube", seed=0); b.reset("put it back", seed=1)
+    >>> obs = {"image": {"side": np.zeros((3, 32, 32), np.uint8)},
+    ...        "state": np.zeros(8, np.float32)}
+    >>> out = stepper.step([a, b], [stepper.check(obs)] * 2)
+    >>> out[0].action.shape, out[0].chunk.shape, out[0].replanned, a.steps
+    ((8,), (16, 8), True, 1)
+    >>> stepper.check({"image": {}, "state": np.zeros(8, np.float32)})
+    Traceback (most recent call last):
+    ...
+    ValueError: observation: expected cameras ['side'], got []
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from torchrl.modules import set_recurrent_mode
+
+from recat_rl import keys
+from recat_rl.modules.action_queue import QUEUE_NOISE, REPLANNED
+from recat_rl.modules.observations import camera_frames, proprio_frames
+from recat_rl.modules.policy import ChunkedPolicy
+from recat_rl.serving.session import Session
+
+
+@dataclass
+class StepResult:
+    """What one session's step gives: the action ``[d_a]``, the chunk being executed
+    ``[K, d_a]``, whether it was sampled at this step, and the session's step count after it."""
+
+    action: np.ndarray
+    chunk: np.ndarray
+    replanned: bool
+    step: int
+
+
+class SessionStepper:
+    """Batched steps of ``policy`` over sessions (see the module docstring)."""
+
+    def __init__(self, policy: ChunkedPolicy) -> None:
+        if not isinstance(policy, ChunkedPolicy):
+            raise ValueError(
+                f"policy: expected a ChunkedPolicy (ReCATPolicy, DiffusionPolicy), got "
+                f"{type(policy).__name__}"
+            )
+        self.policy = policy.eval()
+        self.device = next(policy.parameters()).device
+        zero = TensorDict({}, [])
+        for primer in policy.make_tensordict_primer():
+            zero.update(primer.primers.zero())
+        self._zero = zero
+        self.state_keys = list(zero.keys(include_nested=True, leaves_only=True))
+        encoder = policy.encoder
+        self.cameras = tuple(encoder.cameras)
+        self.image_size = int(encoder.image_size)
+        self.state_dim = int(encoder.config.state_dim)
+        self.noise_shape = (policy.decoder.horizon, policy.decoder.action_dim)
+
+    def spec(self) -> dict:
+        """What a client needs to know to build observations (sent in the ``hello`` reply)."""
+        horizon, action_dim = self.noise_shape
+        return {
+            "cameras": list(self.cameras),
+            "image_shape": [3, self.image_size, self.image_size],
+            "state_dim": self.state_dim,
+            "action_dim": action_dim,
+            "horizon": horizon,
+            "execute": self.policy.queue.execute,
+        }
+
+    def initial_state(self) -> TensorDictBase:
+        """One row of the policy's state at an episode start (its primers' zeros)."""
+        return self._zero.clone()
+
+    def check(self, observation: Mapping) -> dict:
+        """The tensors of one wire observation, checked (``ValueError`` naming the field)."""
+        if not isinstance(observation, Mapping):
+            raise ValueError(
+                f"observation: expected a map with 'image' and 'state', got {type(observation)}"
+            )
+        unknown = sorted(set(observation) - {"image", "state"})
+        if unknown:
+            raise ValueError(f"observation: unexpected fields {unknown}; expected image, state")
+        images = observation.get("image", {})
+        if not isinstance(images, Mapping) or sorted(images) != sorted(self.cameras):
+            got = sorted(images) if isinstance(images, Mapping) else type(images).__name__
+            raise ValueError(f"observation: expected cameras {sorted(self.cameras)}, got {got}")
+        tensors = {keys.image(c): self._tensor(f"image.{c}", images[c]) for c in self.cameras}
+        tensors[keys.STATE] = self._tensor("state", observation.get("state"))
+        wanted = {keys.image(c): torch.uint8 for c in self.cameras} | {keys.STATE: torch.float32}
+        for key, dtype in wanted.items():
+            if tensors[key].dtype != dtype:
+                raise ValueError(f"{key}: expected dtype {dtype}, got {tensors[key].dtype}")
+        row = TensorDict({k: v.unsqueeze(0) for k, v in tensors.items()}, [1])
+        for c in self.cameras:
+            camera_frames(row, keys.image(c), self.image_size, torch.float32)
+        proprio_frames(row, keys.STATE, self.state_dim, torch.float32)
+        return tensors
+
+    @staticmethod
+    def _tensor(name: str, value) -> torch.Tensor:
+        if not isinstance(value, np.ndarray):
+            raise ValueError(f"observation.{name}: expected an array, got {type(value).__name__}")
+        return torch.from_numpy(value.copy())
+
+    @torch.no_grad()
+    def step(self, sessions: Sequence[Session], observations: Sequence[dict]) -> list[StepResult]:
+        """One policy step for every session (rows in order); commits their next states."""
+        if len(sessions) != len(observations) or not sessions:
+            raise ValueError(
+                f"step: expected one observation per session, got {len(observations)} for "
+                f"{len(sessions)} sessions"
+            )
+        for s in sessions:
+            if not s.started or not s.instruction:
+                raise ValueError(f"session {s.id}: no episode with an instruction; reset first")
+        n = len(sessions)
+        td = torch.stack([s.state for s in sessions]).to_tensordict()
+        for key in observations[0]:
+            td.set(key, torch.stack([o[key] for o in observations]))
+        td.set(keys.IS_INIT, torch.tensor([[s.is_init] for s in sessions]))
+        td.set(QUEUE_NOISE, torch.stack([s.noise for s in sessions]))
+        td.set(keys.INSTRUCTION, NonTensorStack(*[s.instruction for s in sessions]))
+        with set_recurrent_mode(False):
+            out = self.policy(td.to(self.device)).to("cpu")
+        nxt = out.get("next").select(*self.state_keys)
+        action, chunk = out.get(keys.ACTION), out.get(keys.ACTION_CHUNK)
+        replanned = out.get(REPLANNED).reshape(n).tolist()
+        results = []
+        for i, session in enumerate(sessions):
+            session.advance(nxt[i].clone(), replanned[i])
+            results.append(
+                StepResult(action[i].numpy(), chunk[i].numpy(), replanned[i], session.steps)
+            )
+        return results

@@ -1,0 +1,297 @@
+"""``recat-rl serve`` with real server processes on 127.0.0.1 and real clients: session
+isolation under batching, resets, malformed messages, limits (full server, idle expiry,
+disconnects), token refusal, timeouts, and a PyBullet TorchRL rollout driven through the server
+that gives the in-process policy's actions."""
+
+from __future__ import annotations
+
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from websockets.sync.client import connect
+
+from recat_rl import keys
+from recat_rl.cli import main
+from recat_rl.envs import make_env
+from recat_rl.serving import (
+    PolicyClient,
+    ServerRefusedError,
+    ServingError,
+    ServingTimeoutError,
+    SessionLostError,
+    observation_from_tensordict,
+    protocol,
+)
+from recat_rl.serving.remote_policy import RemotePolicy
+from recat_rl.training.checkpoint import save_checkpoint
+from recat_rl.training.imitation import PolicyConfig, load_policy
+
+TOKEN = "s3cret"
+SIZE = 32  # the tiny preset's cameras
+INSTRUCTIONS = ("transfer two scoops", "transfer three scoops", "put the cube in the bowl")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A tiny ReCAT policy (random weights, fitted normalization) saved as a run folder."""
+    run = tmp_path_factory.mktemp("run")
+    config = PolicyConfig(preset="tiny")
+    torch.manual_seed(0)
+    policy = config.build()
+    policy.set_normalization({"mean": torch.zeros(8), "std": torch.full((8,), 0.1)})
+    save_checkpoint(
+        run,
+        0,
+        model_state=policy.state_dict(),
+        model_config=config.to_dict(),
+        train_config={},
+        trainer_state={"step": 0},
+    )
+    return run
+
+
+def _start(checkpoint, *options) -> subprocess.Popen:
+    args = [sys.executable, "-m", "recat_rl.cli", "serve", "--checkpoint", str(checkpoint)]
+    return subprocess.Popen(
+        [*args, "--port", "0", *options], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+    )
+
+
+def _url(process: subprocess.Popen) -> str:
+    line = process.stdout.readline().decode()  # blocks until listening (or exit)
+    found = re.search(r"listening on (ws://\S+)", line)
+    assert found, f"server did not start (exit {process.poll()}): {line!r}"
+    return found.group(1)
+
+
+@pytest.fixture(scope="module")
+def servers(checkpoint):
+    """Two server processes started together: ``open`` (no token, 4 sessions, a long batching
+    window so that concurrent steps surely meet) and ``guarded`` (token, 1 s idle expiry)."""
+    procs = {
+        "open": _start(checkpoint, "--max-sessions", "4", "--max-wait-ms", "50"),
+        "guarded": _start(checkpoint, "--token", TOKEN, "--idle-timeout-s", "1"),
+    }
+    try:
+        yield {name: _url(p) for name, p in procs.items()}
+    finally:
+        for p in procs.values():
+            p.terminate()
+            p.wait(timeout=30)
+
+
+def observations(seed: int, steps: int) -> list[dict]:
+    """A stream of random observations (different per seed)."""
+    rng = np.random.default_rng(seed)
+    return [
+        {
+            "image": {
+                c: rng.integers(0, 256, (3, SIZE, SIZE), dtype=np.uint8) for c in ("side", "wrist")
+            },
+            "state": rng.standard_normal(8).astype(np.float32),
+        }
+        for _ in range(steps)
+    ]
+
+
+def episode(client: PolicyClient, instruction: str, stream: list[dict], seed: int, barrier=None):
+    """Actions [T, 8] and batch sizes of one episode; the barrier makes clients step together."""
+    client.reset(instruction, seed=seed)
+    actions, batches = [], []
+    for obs in stream:
+        if barrier is not None:
+            barrier.wait(timeout=60)
+        reply = client.step(obs)
+        actions.append(reply.action)
+        batches.append(reply.batch)
+    return np.stack(actions), batches
+
+
+def test_sessions_are_isolated_batched_or_alone(servers):
+    url, n, T = servers["open"], 3, 9
+    streams = [observations(i, T) for i in range(n)]
+    barrier, results = threading.Barrier(n), [None] * n
+
+    def run(i):
+        with PolicyClient(url) as client:
+            results[i] = episode(client, INSTRUCTIONS[i], streams[i], seed=i, barrier=barrier)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert all(r is not None for r in results), "a client thread failed"
+    assert max(b for _, batches in results for b in batches) > 1  # steps really were batched
+    for i in range(n):
+        with PolicyClient(url) as client:
+            alone, batches = episode(client, INSTRUCTIONS[i], streams[i], seed=i)
+        assert set(batches) == {1}
+        np.testing.assert_allclose(results[i][0], alone, atol=1e-5, rtol=0)
+    # and the sessions really differ (their inputs and noise do)
+    assert not np.allclose(results[0][0], results[1][0], atol=1e-3)
+
+
+def test_reset_starts_a_fresh_episode(servers):
+    stream = observations(7, 6)
+    with PolicyClient(servers["open"]) as client:
+        first, _ = episode(client, INSTRUCTIONS[0], stream, seed=5)
+        # an episode after a history of other steps: reset zeroes memory and queue
+        episode(client, INSTRUCTIONS[1], observations(8, 5), seed=9)
+        again, _ = episode(client, INSTRUCTIONS[0], stream, seed=5)
+        client.reset(INSTRUCTIONS[0], seed=5)
+        reply = client.step(stream[0], chunk=True)
+        assert (reply.step, reply.replanned, reply.chunk.shape) == (1, True, (16, 8))
+        np.testing.assert_array_equal(reply.chunk[0], reply.action)
+        other_seed, _ = episode(client, INSTRUCTIONS[0], stream, seed=6)
+    np.testing.assert_allclose(first, again, atol=1e-6, rtol=0)
+    assert not np.allclose(first, other_seed, atol=1e-3)
+
+
+def _raw_error(ws, frame) -> dict:
+    ws.send(frame)
+    reply = protocol.decode(ws.recv(timeout=30))
+    assert reply["type"] == "error", reply
+    return reply
+
+
+def test_malformed_messages_get_an_error_and_the_server_goes_on(servers):
+    url = servers["open"]
+    good = observations(3, 4)
+    with PolicyClient(url) as bystander, connect(url) as ws:
+        bystander.reset(INSTRUCTIONS[2], seed=1)
+        reference = [bystander.act(good[0])]
+        assert protocol.decode(ws.recv(timeout=30))["type"] == "hello"
+        step = {"type": "step", "observation": good[0]}
+        assert _raw_error(ws, protocol.encode(step))["code"] == "no_episode"
+        ws.send(protocol.encode({"type": "reset", "instruction": INSTRUCTIONS[0]}))
+        assert protocol.decode(ws.recv(timeout=30))["type"] == "reset"
+        assert _raw_error(ws, "a text frame")["code"] == "bad_message"
+        assert _raw_error(ws, b"\xc1garbage")["code"] == "bad_message"
+        assert _raw_error(ws, protocol.encode({"type": "jump"}))["code"] == "bad_message"
+        short = msgpack.ExtType(protocol.ARRAY_EXT, msgpack.packb(["<f4", [8], b"\0" * 12]))
+        lying = msgpack.packb({"type": "step", "observation": {"state": short}})
+        assert "12 bytes" in _raw_error(ws, lying)["message"]
+        bad = {
+            "wrong shape": {**good[0], "state": np.zeros(7, np.float32)},
+            "wrong dtype": {**good[0], "state": np.zeros(8, np.float64)},
+            "missing camera": {**good[0], "image": {"side": good[0]["image"]["side"]}},
+            "NaN": {**good[0], "state": np.full(8, np.nan, np.float32)},
+            "image dtype": {
+                **good[0],
+                "image": {c: np.zeros((3, SIZE, SIZE), np.float32) for c in ("side", "wrist")},
+            },
+        }
+        for name, obs in bad.items():
+            reply = _raw_error(ws, protocol.encode({"type": "step", "observation": obs}))
+            assert reply["code"] == "bad_observation", (name, reply)
+        # the session that sent them goes on from its first step; the bystander's too
+        ws.send(protocol.encode(step))
+        reply = protocol.decode(ws.recv(timeout=30))
+        assert (reply["type"], reply["step"]) == ("action", 1)
+        reference += [bystander.act(obs) for obs in good[1:]]
+        with pytest.raises(ServingError, match="bad_observation"):
+            bystander.act(bad["NaN"])
+        assert bystander.step(good[0]).step == 5
+    with PolicyClient(url) as fresh:
+        again, _ = episode(fresh, INSTRUCTIONS[2], good, seed=1)
+    np.testing.assert_allclose(np.stack(reference), again, atol=1e-5, rtol=0)
+
+
+def connect_when_free(url: str) -> PolicyClient:
+    """A new session, waiting (at most 10 s) for the server to free closed ones."""
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            return PolicyClient(url).connect()
+        except ServerRefusedError as err:
+            assert err.status == 503 and time.monotonic() < deadline, "closed sessions stay"
+            time.sleep(0.05)
+
+
+def test_full_server_refuses_politely_and_a_disconnect_frees_a_slot(servers):
+    url = servers["open"]
+    clients = [connect_when_free(url) for _ in range(4)]
+    try:
+        with pytest.raises(ServerRefusedError, match="server full") as refused:
+            PolicyClient(url).connect()
+        assert refused.value.status == 503
+        clients.pop().close()
+        clients.append(connect_when_free(url))
+        clients[-1].reset(INSTRUCTIONS[0])
+        assert clients[-1].act(observations(0, 1)[0]).shape == (8,)
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_token_is_required_and_checked(servers, checkpoint, capsys):
+    url = servers["guarded"]
+    for token in (None, "wrong"):
+        with pytest.raises(ServerRefusedError, match="token") as refused:
+            PolicyClient(url, token=token).connect()
+        assert refused.value.status == 401
+    with PolicyClient(url, token=TOKEN) as client:
+        client.reset(INSTRUCTIONS[0])
+        assert client.act(observations(0, 1)[0]).shape == (8,)
+    # beyond localhost without a token: refused before anything is loaded
+    assert main(["serve", "--checkpoint", str(checkpoint), "--host", "0.0.0.0"]) == 2
+    assert "requires a token" in capsys.readouterr().err
+
+
+def test_idle_session_expires_and_is_never_silently_restarted(servers):
+    client = PolicyClient(servers["guarded"], token=TOKEN).connect()
+    first = client.session
+    client.reset(INSTRUCTIONS[0])
+    obs = observations(0, 1)[0]
+    client.act(obs)
+    time.sleep(3.0)  # > 1 s idle timeout + the expiry check period
+    with pytest.raises(SessionLostError, match="expired"):
+        client.act(obs)
+    with pytest.raises(SessionLostError, match="reset"):  # still lost: no silent new memory
+        client.act(obs)
+    client.reset(INSTRUCTIONS[0])  # a new episode reconnects
+    assert client.session != first and client.step(obs).step == 1
+    client.close()
+
+
+def test_no_reply_within_the_timeout_is_a_lost_session():
+    with socket.socket() as listener:  # a real socket that never answers the handshake
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        with pytest.raises(ServingTimeoutError):
+            PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=0.5).connect()
+
+
+def test_torchrl_rollout_through_the_server_gives_the_in_process_actions(servers, checkpoint):
+    T, seed = 12, 3
+    policy = load_policy(checkpoint)
+    local = make_env("count", image_size=SIZE, max_steps=T)
+    local.append_transform(policy.make_tensordict_primer())
+    local.set_seed(0)
+    policy.seed(seed)
+    with torch.no_grad():
+        expected = local.rollout(T, policy)
+    local.close()
+
+    remote = make_env("count", image_size=SIZE, max_steps=T)
+    remote.set_seed(0)
+    with PolicyClient(servers["open"]) as client:
+        served = remote.rollout(T, RemotePolicy(client, seed=seed))
+    remote.close()
+    assert served.shape == expected.shape == (T,)
+    torch.testing.assert_close(served[keys.STATE], expected[keys.STATE], atol=1e-5, rtol=0)
+    torch.testing.assert_close(served[keys.ACTION], expected[keys.ACTION], atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        served[keys.ACTION_CHUNK], expected[keys.ACTION_CHUNK], atol=1e-5, rtol=0
+    )
+    assert observation_from_tensordict(served[0])["state"].dtype == np.float32
