@@ -31,6 +31,8 @@ from recat_rl.serving import (
     protocol,
 )
 from recat_rl.serving.remote_policy import RemotePolicy
+from recat_rl.serving.session import SessionStore
+from recat_rl.serving.stepper import SessionStepper
 from recat_rl.training.checkpoint import save_checkpoint
 from recat_rl.training.imitation import PolicyConfig, load_policy
 
@@ -295,3 +297,41 @@ def test_torchrl_rollout_through_the_server_gives_the_in_process_actions(servers
         served[keys.ACTION_CHUNK], expected[keys.ACTION_CHUNK], atol=1e-5, rtol=0
     )
     assert observation_from_tensordict(served[0])["state"].dtype == np.float32
+
+
+@pytest.mark.parametrize("family", ["recat", "diffusion"])
+def test_stepper_rows_are_their_session_alone(family):
+    """In process, for both chunked policy families: a batched step of three sessions gives
+    each the actions it gets alone (its own state, is_init and noise); the noise is consumed
+    only when a row replans."""
+    torch.manual_seed(0)
+    memory = "recat" if family == "recat" else "none"
+    policy = PolicyConfig(policy=family, preset="tiny", memory=memory).build()
+    policy.set_normalization({"min": -torch.ones(8), "max": torch.ones(8)}, mode="min_max")
+    stepper = SessionStepper(policy)
+    store = SessionStore(max_sessions=6, idle_timeout_s=60.0)
+    n, T = 3, 6
+    streams = [observations(10 + i, T) for i in range(n)]
+
+    def run(sessions, rows):
+        for s, i in zip(sessions, rows, strict=True):
+            s.reset(INSTRUCTIONS[i], seed=i)
+        out = [[] for _ in rows]
+        for t in range(T):
+            obs = [stepper.check(streams[i][t]) for i in rows]
+            for k, r in enumerate(stepper.step(sessions, obs)):
+                out[k].append((r.action, r.replanned))
+        return out
+
+    together = run(
+        [store.open(stepper.initial_state(), stepper.noise_shape) for _ in range(n)], range(n)
+    )
+    for i in range(n):
+        alone = run([store.open(stepper.initial_state(), stepper.noise_shape)], [i])[0]
+        np.testing.assert_allclose(  # DDIM's 10 U-Net passes round batched convs to ~1e-5
+            np.stack([a for a, _ in together[i]]),
+            np.stack([a for a, _ in alone]),
+            atol=1e-5 if family == "recat" else 1e-4,
+            rtol=0,
+        )
+        assert [r for _, r in alone] == [t % policy.queue.execute == 0 for t in range(T)]

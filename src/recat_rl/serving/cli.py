@@ -51,6 +51,8 @@ class ServeConfig:
     max_wait_ms: float = 5.0
     """how long a step may wait for other sessions' steps to join its batch"""
     device: str = "cpu"
+    threads: int | None = None
+    """torch intra-op threads (default: torch's)"""
     ema: bool = True
     """use the EMA weights when the checkpoint has them"""
 
@@ -62,6 +64,8 @@ def run(config: ServeConfig) -> None:
             f"--host {config.host}: binding beyond localhost requires a token (--token or "
             f"${protocol.TOKEN_ENV})"
         )
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
     policy = load_policy(config.checkpoint, ema=config.ema).to(torch.device(config.device))
     server = PolicyServer(
         policy,

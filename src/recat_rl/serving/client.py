@@ -72,13 +72,14 @@ class ServerRefusedError(ConnectionError):
 @dataclass
 class StepReply:
     """One step's answer: the action ``[d_a]``, the session's step count after it, whether a
-    chunk was sampled at this step, the size of the batch it ran in, and the chunk being
-    executed ``[K, d_a]`` (only when asked for)."""
+    chunk was sampled at this step, the size of the batch it ran in and that forward's wall time
+    on the server (ms), and the chunk being executed ``[K, d_a]`` (only when asked for)."""
 
     action: np.ndarray
     step: int
     replanned: bool
     batch: int
+    forward_ms: float
     chunk: np.ndarray | None = None
 
 
@@ -206,9 +207,8 @@ class PolicyClient:
         if instruction is not None:
             message["instruction"] = instruction
         reply = self._request(message)
-        return StepReply(
-            reply["action"], reply["step"], reply["replanned"], reply["batch"], reply.get("chunk")
-        )
+        fields = ("action", "step", "replanned", "batch", "forward_ms")
+        return StepReply(*(reply[f] for f in fields), chunk=reply.get("chunk"))
 
     def act(self, observation: dict) -> np.ndarray:
         """The action ``[d_a]`` for one observation (see :meth:`step`)."""

@@ -19,7 +19,8 @@ Messages (client -> server):
 Replies (server -> client): ``{"type": "hello", "session": str, "spec": {...}}`` once per
 connection (the policy's cameras, image size, state and action dimensions, chunk length);
 ``{"type": "reset", "episode": int}``; ``{"type": "action", "action": float32 [d_a],
-"step": int, "replanned": bool, "chunk": float32 [K, d_a] (when asked)}``; ``{"type": "error",
+"step": int, "replanned": bool, "batch": int (sessions in its forward), "forward_ms": float (that
+forward's wall time), "chunk": float32 [K, d_a] (when asked)}``; ``{"type": "error",
 "code": str, "message": str}``.
 
 Examples:

@@ -189,6 +189,7 @@ class PolicyServer:
             "step": result.step,
             "replanned": result.replanned,
             "batch": batch,
+            "forward_ms": result.forward_ms,
         }
         if message.get("chunk", False):
             reply["chunk"] = result.chunk

@@ -35,6 +35,7 @@ Examples:
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -53,12 +54,14 @@ from recat_rl.serving.session import Session
 @dataclass
 class StepResult:
     """What one session's step gives: the action ``[d_a]``, the chunk being executed
-    ``[K, d_a]``, whether it was sampled at this step, and the session's step count after it."""
+    ``[K, d_a]``, whether it was sampled at this step, the session's step count after it, and
+    the wall time (ms) of the batched policy call that produced it."""
 
     action: np.ndarray
     chunk: np.ndarray
     replanned: bool
     step: int
+    forward_ms: float
 
 
 class SessionStepper:
@@ -80,7 +83,9 @@ class SessionStepper:
         encoder = policy.encoder
         self.cameras = tuple(encoder.cameras)
         self.image_size = int(encoder.image_size)
-        self.state_dim = int(encoder.config.state_dim)
+        # ObservationEncoder keeps it in its config, the Diffusion Policy encoder as an attribute
+        config = getattr(encoder, "config", encoder)
+        self.state_dim = int(config.state_dim)
         self.noise_shape = (policy.decoder.horizon, policy.decoder.action_dim)
 
     def spec(self) -> dict:
@@ -148,8 +153,10 @@ class SessionStepper:
         td.set(keys.IS_INIT, torch.tensor([[s.is_init] for s in sessions]))
         td.set(QUEUE_NOISE, torch.stack([s.noise for s in sessions]))
         td.set(keys.INSTRUCTION, NonTensorStack(*[s.instruction for s in sessions]))
+        tic = time.perf_counter()
         with set_recurrent_mode(False):
             out = self.policy(td.to(self.device)).to("cpu")
+        forward_ms = 1000 * (time.perf_counter() - tic)
         nxt = out.get("next").select(*self.state_keys)
         action, chunk = out.get(keys.ACTION), out.get(keys.ACTION_CHUNK)
         replanned = out.get(REPLANNED).reshape(n).tolist()
@@ -157,6 +164,8 @@ class SessionStepper:
         for i, session in enumerate(sessions):
             session.advance(nxt[i].clone(), replanned[i])
             results.append(
-                StepResult(action[i].numpy(), chunk[i].numpy(), replanned[i], session.steps)
+                StepResult(
+                    action[i].numpy(), chunk[i].numpy(), replanned[i], session.steps, forward_ms
+                )
             )
         return results
