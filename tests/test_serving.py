@@ -335,3 +335,37 @@ def test_stepper_rows_are_their_session_alone(family):
             rtol=0,
         )
         assert [r for _, r in alone] == [t % policy.queue.execute == 0 for t in range(T)]
+
+
+def test_a_row_the_policy_refuses_fails_alone_in_its_batch(servers):
+    """An instruction too long for the policy passes the checks and fails in the batched
+    forward: the batch is rerun row by row, only that session gets the error."""
+    url, stream = servers["open"], observations(21, 3)
+    too_long = " ".join(["scoop"] * 400)  # more tokens than max_instruction_length
+    barrier, replies = threading.Barrier(2), {}
+
+    def run(name, instruction):
+        with PolicyClient(url) as client:
+            client.reset(INSTRUCTIONS[0], seed=0)
+            steps = []
+            for obs in stream:
+                barrier.wait(timeout=60)
+                try:
+                    steps.append(client.step(obs, instruction=instruction).action)
+                except ServingError as err:
+                    steps.append(err)
+            replies[name] = steps
+
+    threads = [
+        threading.Thread(target=run, args=("good", None)),
+        threading.Thread(target=run, args=("bad", too_long)),
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert all(isinstance(e, ServingError) and e.code == "step_failed" for e in replies["bad"])
+    assert "max_instruction_length" in str(replies["bad"][0])
+    with PolicyClient(url) as client:
+        alone, _ = episode(client, INSTRUCTIONS[0], stream, seed=0)
+    np.testing.assert_allclose(np.stack(replies["good"]), alone, atol=1e-5, rtol=0)

@@ -173,15 +173,16 @@ class PolicyServer:
             observation = self.stepper.check(message.get("observation"))
         except ValueError as err:
             return protocol.error("bad_observation", str(err))
-        if instruction is not None:
-            session.instruction = instruction
-        if session.instruction is None:
+        if instruction is None and session.instruction is None:
             return protocol.error(
                 "bad_observation", "instruction: none given at reset or in this step"
             )
+        previous = session.instruction
+        session.instruction = instruction or previous
         try:
             result, batch = await self.batcher.submit((session, observation))
         except Exception as err:  # the policy refused this row; the session is unchanged
+            session.instruction = previous
             return protocol.error("step_failed", f"{type(err).__name__}: {err}")
         reply = {
             "type": "action",
