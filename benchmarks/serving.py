@@ -18,7 +18,8 @@ state); every loop is bounded (``--steps`` per client).
   overhead <= 2 ms at 1 client.
 * **Throughput** at 16 clients: steps per second over all sessions, on a server that batches
   (``--max-batch 16``) and on one that serves one step at a time (``--max-batch 1``), the
-  second started after the first has stopped. Target: ratio >= 4.
+  second started after the first has stopped. Target: ratio >= 4. For scale, the in-process
+  ratio ``16 * p50(batch 1) / p50(batch 16)`` is what batching alone can give on the machine.
 * **Isolation**: 16 clients with different instructions and observation streams run an episode
   concurrently (batched), then each alone on the same server; the largest absolute difference
   of any action. Target: <= 1e-5 for every session.
@@ -241,6 +242,10 @@ def main() -> None:
         single.stop()
     throughput["one_at_a_time_steps_per_s"] = one_at_a_time["steps_per_s"]
     throughput["ratio"] = throughput["batched_steps_per_s"] / one_at_a_time["steps_per_s"]
+    # the most batching can give on this machine: 16 in-process batch-1 steps vs one batch-16 step
+    throughput["in_process_ratio"] = (
+        16 * latency[1]["in_process_p50_ms"] / latency[16]["in_process_p50_ms"]
+    )
 
     targets = {
         "p50_overhead_1_client_le_2ms": latency[1]["overhead_p50_ms"] <= 2.0,
@@ -287,7 +292,8 @@ def main() -> None:
     print(
         f"throughput at 16 clients: batched {throughput['batched_steps_per_s']:.1f} steps/s, "
         f"one at a time {throughput['one_at_a_time_steps_per_s']:.1f} steps/s, "
-        f"ratio {throughput['ratio']:.2f}x (target >= 4)"
+        f"ratio {throughput['ratio']:.2f}x (target >= 4; in process, batch 16 vs 16 x batch 1: "
+        f"{throughput['in_process_ratio']:.2f}x)"
     )
     print(f"isolation: max |batched - alone| = {max(diffs):.2e} over 16 sessions (target <= 1e-5)")
     print(f"targets met: {targets}")

@@ -9,8 +9,10 @@ primer. With the same checkpoint and seed, ``env.rollout(T, RemotePolicy(client,
 gives the actions of the in-process policy after ``policy.seed(s)`` (tests/test_serving.py).
 
 Examples:
-    >>> RemotePolicy.__mro__[1].__name__
-    'TensorDictModuleBase'
+    >>> RemotePolicy(PolicyClient("ws://127.0.0.1:8000"))  # not connected: no spec yet
+    Traceback (most recent call last):
+    ...
+    ValueError: client: expected a connected PolicyClient (call connect() first)
 """
 
 from __future__ import annotations

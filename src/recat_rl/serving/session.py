@@ -12,13 +12,12 @@ lists those idle for longer than ``idle_timeout_s``.
 
 Examples:
     >>> import torch
-    >>> from tensordict import TensorDict
     >>> store = SessionStore(max_sessions=1, idle_timeout_s=60.0)
-    >>> session = store.open(TensorDict({"h": torch.zeros(2)}, []), noise_shape=(4, 2))
+    >>> session = store.open({("memory", "h"): torch.zeros(2)}, noise_shape=(4, 2))
     >>> session.reset("pick up the cube", seed=0)
     >>> session.is_init, session.steps, session.noise.shape
     (True, 0, torch.Size([4, 2]))
-    >>> store.open(TensorDict({}, []), noise_shape=(4, 2))
+    >>> store.open({}, noise_shape=(4, 2))
     Traceback (most recent call last):
     ...
     recat_rl.serving.session.ServerFullError: server full: 1 of 1 sessions in use
@@ -30,10 +29,11 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
-from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 
 
 class ServerFullError(RuntimeError):
@@ -45,9 +45,9 @@ class Session:
     """One robot's memory session (see the module docstring)."""
 
     id: str
-    initial_state: TensorDictBase
+    initial_state: Mapping[NestedKey, torch.Tensor]
     noise_shape: tuple[int, ...]
-    state: TensorDictBase | None = None
+    state: dict[NestedKey, torch.Tensor] | None = None
     instruction: str | None = None
     episode: int = 0
     steps: int = 0
@@ -68,7 +68,7 @@ class Session:
     def reset(self, instruction: str | None, seed: int) -> None:
         """Start a new episode: zero state, step 0, ``is_init`` set, the noise generator seeded
         with ``seed`` and the first chunk's noise drawn from it."""
-        self.state = self.initial_state.clone()
+        self.state = dict(self.initial_state)  # its tensors are never written in place
         self.instruction = instruction
         self.episode += 1
         self.steps = 0
@@ -80,7 +80,7 @@ class Session:
         """Draw the noise of the next chunk from this session's generator."""
         self.noise = torch.randn(self.noise_shape, generator=self.generator)
 
-    def advance(self, state: TensorDictBase, replanned: bool) -> None:
+    def advance(self, state: dict[NestedKey, torch.Tensor], replanned: bool) -> None:
         """Commit one step: the policy's next state; a consumed noise is replaced."""
         self.state = state
         self.steps += 1
@@ -108,7 +108,9 @@ class SessionStore:
     def full(self) -> bool:
         return len(self._sessions) >= self.max_sessions
 
-    def open(self, initial_state: TensorDictBase, noise_shape: tuple[int, ...]) -> Session:
+    def open(
+        self, initial_state: Mapping[NestedKey, torch.Tensor], noise_shape: tuple[int, ...]
+    ) -> Session:
         """A new session (no episode started yet); :class:`ServerFullError` when all are taken."""
         if self.full:
             raise ServerFullError(

@@ -7,7 +7,8 @@ finite; anything else is a ``ValueError`` naming the field), so that a bad reque
 before it meets other sessions. :meth:`SessionStepper.step` stacks ``n`` sessions into one
 ``[n]`` tensordict (observations, instruction, ``is_init`` per row, each row's recurrent state,
 and each row's pre-drawn noise under ``("recat", "queue", "noise")``), runs the policy once in
-sequential mode without autograd, and commits to every session its ``("next", state)`` row.
+sequential mode without autograd, and commits to every session its ``("next", state)`` row
+(a session's state is a dict of tensors by state key).
 Row ``i``'s result therefore depends only on session ``i`` (its state, observation and noise):
 the same session gives the same actions alone or batched, up to the float rounding of batched
 kernels. Nothing is committed when the forward raises.
@@ -41,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tensordict import NonTensorStack, TensorDict
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
@@ -78,8 +79,8 @@ class SessionStepper:
         zero = TensorDict({}, [])
         for primer in policy.make_tensordict_primer():
             zero.update(primer.primers.zero())
-        self._zero = zero
-        self.state_keys = list(zero.keys(include_nested=True, leaves_only=True))
+        self._zero = dict(zero.items(include_nested=True, leaves_only=True))
+        self.state_keys = list(self._zero)
         encoder = policy.encoder
         self.cameras = tuple(encoder.cameras)
         self.image_size = int(encoder.image_size)
@@ -100,9 +101,10 @@ class SessionStepper:
             "execute": self.policy.queue.execute,
         }
 
-    def initial_state(self) -> TensorDictBase:
-        """One row of the policy's state at an episode start (its primers' zeros)."""
-        return self._zero.clone()
+    def initial_state(self) -> dict[tuple[str, ...], torch.Tensor]:
+        """One row of the policy's state at an episode start (its primers' zeros), by key.
+        Shared, never written: a step stacks the rows into new tensors."""
+        return self._zero
 
     def check(self, observation: Mapping) -> dict:
         """The tensors of one wire observation, checked (``ValueError`` naming the field)."""
@@ -147,22 +149,27 @@ class SessionStepper:
             if not s.started or not s.instruction:
                 raise ValueError(f"session {s.id}: no episode with an instruction; reset first")
         n = len(sessions)
-        td = torch.stack([s.state for s in sessions]).to_tensordict()
-        for key in observations[0]:
-            td.set(key, torch.stack([o[key] for o in observations]))
-        td.set(keys.IS_INIT, torch.tensor([[s.is_init] for s in sessions]))
-        td.set(QUEUE_NOISE, torch.stack([s.noise for s in sessions]))
+        # plain tensors per key: stacking and unbinding them is several times cheaper than
+        # stacking and indexing tensordicts, row by row
+        rows = {k: torch.stack([s.state[k] for s in sessions]) for k in self.state_keys}
+        rows |= {k: torch.stack([o[k] for o in observations]) for k in observations[0]}
+        rows[keys.IS_INIT] = torch.tensor([[s.is_init] for s in sessions])
+        rows[QUEUE_NOISE] = torch.stack([s.noise for s in sessions])
+        td = TensorDict(rows, [n], device=self.device)
         td.set(keys.INSTRUCTION, NonTensorStack(*[s.instruction for s in sessions]))
         tic = time.perf_counter()
         with set_recurrent_mode(False):
-            out = self.policy(td.to(self.device)).to("cpu")
+            out = self.policy(td)
         forward_ms = 1000 * (time.perf_counter() - tic)
-        nxt = out.get("next").select(*self.state_keys)
-        action, chunk = out.get(keys.ACTION), out.get(keys.ACTION_CHUNK)
+        nxt = out.get("next")
+        states = {k: nxt.get(k).cpu().unbind(0) for k in self.state_keys}
+        action, chunk = out.get(keys.ACTION).cpu(), out.get(keys.ACTION_CHUNK).cpu()
         replanned = out.get(REPLANNED).reshape(n).tolist()
         results = []
         for i, session in enumerate(sessions):
-            session.advance(nxt[i].clone(), replanned[i])
+            # views of the batch's next state: no copy (the next step stacks them into new
+            # tensors, so nothing writes them); a batch is freed once all its rows moved on
+            session.advance({k: v[i] for k, v in states.items()}, replanned[i])
             results.append(
                 StepResult(
                     action[i].numpy(), chunk[i].numpy(), replanned[i], session.steps, forward_ms
