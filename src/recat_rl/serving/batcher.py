@@ -4,8 +4,10 @@
 item (one session's step) and returns its result. A single worker takes the first waiting
 item, then waits at most ``max_wait_s`` for more, and stops early once it holds ``max_batch``
 items or as many as ``expected()`` says can come (the sessions in an episode: a lone robot is
-never made to wait). The batch runs as ``run(items) -> results`` in one worker thread, so the
-loop keeps receiving meanwhile (requests that arrive during a forward form the next batch).
+never made to wait). The batch runs as ``run(items) -> results`` on the loop itself: requests
+that arrive meanwhile wait in the socket buffers and form the next batch. (A worker thread would
+let the loop read them earlier, at the cost of two thread wake-ups per batch, which on a loaded
+machine cost more than that reading: 19 ms p50 measured on 2 shared cores.)
 ``run`` returns one result per item, in order; a result that is an ``Exception`` is raised to
 that item's caller only. If ``run`` itself raises, the exception goes to every item of the
 batch.
@@ -30,7 +32,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 
@@ -53,7 +54,6 @@ class Batcher:
         self.expected = expected
         self._queue: asyncio.Queue | None = None
         self._worker: asyncio.Task | None = None
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="recat-serve-batch")
 
     async def __aenter__(self) -> Batcher:
         self._queue = asyncio.Queue()
@@ -64,7 +64,6 @@ class Batcher:
         self._worker.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._worker
-        self._executor.shutdown(wait=True)
 
     async def submit(self, item: Any) -> Any:
         """Queue ``item``; its result once its batch has run (or its exception, raised)."""
@@ -92,16 +91,13 @@ class Batcher:
         return batch
 
     async def _work(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             batch = await self._gather()
             live = [(item, fut) for item, fut in batch if not fut.cancelled()]
             if not live:
                 continue
             try:
-                results = await loop.run_in_executor(
-                    self._executor, self.run, [item for item, _ in live]
-                )
+                results = self.run([item for item, _ in live])
             except Exception as err:  # the whole batch failed: every caller hears of it
                 results = [err] * len(live)
             for (_, future), result in zip(live, results, strict=True):

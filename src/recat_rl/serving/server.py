@@ -196,7 +196,7 @@ class PolicyServer:
             reply["chunk"] = result.chunk
         return reply
 
-    # -- the batched forward (in the batcher's worker thread) --------------------------------
+    # -- the batched forward (run by the batcher) --------------------------------------------
     def _run(self, items) -> list[tuple[StepResult, int] | Exception]:
         sessions, observations = zip(*items, strict=True)
         try:
