@@ -63,7 +63,10 @@ def checkpoint(tmp_path_factory):
 def _start(checkpoint, *options) -> subprocess.Popen:
     args = [sys.executable, "-m", "recat_rl.cli", "serve", "--checkpoint", str(checkpoint)]
     return subprocess.Popen(
-        [*args, "--port", "0", *options], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+        # one torch thread: two collapse on a loaded 2-core machine (10x slower steps, measured)
+        [*args, "--port", "0", "--threads", "1", *options],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
     )
 
 
