@@ -352,6 +352,41 @@ def test_frame_encoder_rejects_padding_that_is_not_a_prefix():
         enc(torch.randn(1, 3, 16), pad)
 
 
+@pytest.mark.parametrize(
+    "pattern",
+    [
+        ("mamba2", "bidirectional"),  # the tiny preset's
+        ("mamba2",) * 3 + ("bidirectional",) + ("mamba2",) * 2,  # the paper's hybrid
+        ("bidirectional",) * 3,
+        ("mamba2",) * 3,
+        ("mamba2", "bidirectional", "bidirectional"),
+    ],
+)
+def test_shared_prefix_equals_the_full_sequence(pattern):
+    """encode_shared (the prefix scanned once, carried into each row) gives forward's z and
+    gradients on the concatenated, left-padded sequence, whatever the layer pattern."""
+    torch.manual_seed(0)
+    enc = FrameEncoder(
+        32, pattern, num_heads=4, mixer_options={"mamba2": {"d_state": 8, "head_dim": 16}}
+    )
+    prefix = torch.randn(3, 6, 32, requires_grad=True)
+    x = torch.randn(7, 5, 32, requires_grad=True)
+    pad = torch.tensor([[True] * 2 + [False] * 4, [False] * 6, [True] * 5 + [False]])
+    index = torch.tensor([0, 1, 1, 0, 2, 2, 1])
+    full = torch.cat([prefix[index], x], 1)
+    full_pad = torch.cat([pad[index], torch.zeros(7, 5, dtype=torch.bool)], 1)
+    weights = torch.randn(7, 32)
+    shared = enc.encode_shared(prefix, x, index, pad)
+    grads = torch.autograd.grad((shared * weights).sum(), (prefix, x))
+    reference = enc(full, full_pad)
+    expected = torch.autograd.grad((reference * weights).sum(), (prefix, x))
+    torch.testing.assert_close(shared, reference, atol=ATOL, rtol=0)
+    for got, want in zip(grads, expected, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="index"):
+        enc.encode_shared(prefix, x, torch.full((7,), 3), pad)
+
+
 def test_text_stride_pools_instruction_tokens():
     """Pooling bytes shortens the frame-encoder sequence; the instruction still changes z."""
     enc1 = ObservationEncoder.from_preset("tiny", cameras=("side",), state_dim=4, text_stride=1)

@@ -20,7 +20,9 @@ so ``z_t`` of a frame does not depend on the other instructions in the batch. Th
 token is last so that the causal mixers read it out after every other token.
 
 Batches: a ``[*B]`` or ``[*B, T]`` tensordict is folded into ``prod(batch_size)`` frames and
-encoded in one pass; nothing is carried from one frame to the next.
+encoded in one pass; nothing is carried from one frame to the next. The instruction tokens are
+the same for every frame of an instruction, so the frame encoder runs them once per distinct
+instruction (:meth:`~recat_rl.nn.frame_encoder.FrameEncoder.encode_shared`, exact).
 
 Backbones: built-in ones by default (trainable); pretrained ones from a local folder when
 ``EncoderConfig.vision`` / ``.text`` name one (frozen and LoRA-adapted by default, rank 16 / 8).
@@ -154,7 +156,7 @@ PRESETS: dict[str, EncoderConfig] = {
         num_global=4,
         window=2,
         num_heads=2,
-        mixer_options={"mamba2": {"d_state": 16, "head_dim": 16, "chunk_size": 16}},
+        mixer_options={"mamba2": {"d_state": 16, "head_dim": 16, "chunk_size": 64}},
         text_layers=1,
         text_heads=2,
         max_instruction_length=96,
@@ -465,10 +467,7 @@ class ObservationEncoder(TensorDictModuleBase):
                 patches = self.vision(self._images(tensordict))
             cond = pooled[inverse].repeat_interleave(k, dim=0)
             cams = self.compressor(patches, cond).unflatten(0, (n, k)) + self.camera_embed
-        seq = torch.cat([tokens[inverse], cams.flatten(1, 2), self.proprio(state)[:, None]], dim=1)
-        if pad is not None:
-            tail = torch.zeros(n, seq.shape[1] - pad.shape[1], dtype=torch.bool, device=pad.device)
-            pad = torch.cat([pad[inverse], tail], dim=1)
-        z = self.frame_encoder(seq, pad)
+        own = torch.cat([cams.flatten(1, 2), self.proprio(state)[:, None]], dim=1)
+        z = self.frame_encoder.encode_shared(tokens, own, inverse, pad)
         tensordict.set(self.out_keys[0], z.reshape(*bs, self.out_dim))
         return tensordict
