@@ -35,6 +35,7 @@ from recat_rl.modules.memory import MEMORY_KINDS
 from recat_rl.modules.policy import ReCATPolicy
 from recat_rl.training.checkpoint import load_checkpoint, write_json_atomic
 from recat_rl.training.config import TrainConfig
+from recat_rl.training.rng import seed_all
 from recat_rl.training.trainer import Trainer
 
 POLICIES = ("recat", "diffusion")
@@ -266,9 +267,15 @@ class ImitationConfig:
 
 
 def train(config: ImitationConfig) -> dict:
-    """Run (or resume) one imitation run; returns the trainer's summary."""
+    """Run (or resume) one imitation run; returns the trainer's summary.
+
+    Every random stream is seeded from ``config.train.seed`` before the policy is built, so the
+    initial weights, the batches, the chunk targets and the flow noise are functions of the seed:
+    with one thread, two runs of the same config give bit-identical weights (several threads
+    may reorder float reductions; see ``tests/test_reproducibility.py``)."""
     batches = EpisodeBatches(config.data, config.train.batch_size)
     policy_config = config.policy.for_data(batches)
+    seed_all(config.train.seed)  # the initial weights are a function of the seed alone
     policy = policy_config.build()
     policy.set_normalization(dataset_stats(config.data)[keys.ACTION])
     out = Path(config.train.out_dir)
