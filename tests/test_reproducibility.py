@@ -1,5 +1,6 @@
 """Reproducible imitation runs: with one thread, the same ``train`` config gives bit-identical
-losses and weights whatever ran before it in the process, and the seed is what decides them.
+losses and weights whatever ran before it in the process, and the seed is what decides them;
+and a run's output is the progress bar only (no TorchRL INFO line).
 
 Real parts: a dataset collected by ``recat-rl collect`` (PyBullet ``count``, 32 px), the real
 ``train`` (EpisodeBatches, ReCATPolicy, Trainer, CSV logger, safetensors checkpoints).
@@ -7,11 +8,15 @@ Real parts: a dataset collected by ``recat-rl collect`` (PyBullet ``count``, 32 
 
 from __future__ import annotations
 
+import logging
+import shutil
+
 import pytest
 import torch
 from safetensors.torch import load_file
 
 from recat_rl.data.collect import CollectConfig, collect
+from recat_rl.data.episodes import merged_storage
 from recat_rl.training.checkpoint import latest_checkpoint
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.imitation import ImitationConfig, PolicyConfig, train
@@ -37,19 +42,21 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def run(demos, out, seed: int = 0, memory: str = "recat") -> tuple[dict, list[float]]:
-    """Three training steps; the final weights and the logged per-step losses."""
+def run(
+    demos, out, seed: int = 0, memory: str = "recat", steps: int = 3
+) -> tuple[dict, list[float]]:
+    """``steps`` training steps; the final weights and the logged per-step losses."""
     train(
         ImitationConfig(
             data=str(demos),
             policy=PolicyConfig(preset="tiny", image_size=32, memory=memory, decoder_steps=8),
             train=TrainConfig(
-                steps=3,
+                steps=steps,
                 batch_size=2,
                 lr=1e-3,
                 warmup_steps=1,
                 log_every=1,
-                checkpoint_every=3,
+                checkpoint_every=steps,
                 out_dir=str(out),
                 seed=seed,
                 device="cpu",
@@ -83,3 +90,37 @@ def test_the_seed_decides_the_initial_weights(demos, tmp_path, one_thread):
     assert losses_a != losses_b
     key = next(k for k in a if k.endswith("text_type"))  # set at build, barely trained
     assert not torch.equal(a[key], b[key])
+
+
+class Records(logging.Handler):
+    """Collects the records of the logger it is attached to."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+def test_train_emits_no_torchrl_info_line(demos, tmp_path):
+    """Rebuilding a dataset's merged buffer makes TorchRL log an INFO line per storage (checked
+    here first, so that the handler is known to see them); ``train`` holds them back (they
+    would break the progress bar)."""
+    logger, handler = logging.getLogger("torchrl"), Records()
+    logger.addHandler(handler)
+    try:
+        control = tmp_path / "control"
+        shutil.copytree(demos, control)
+        shutil.rmtree(control / "buffer")
+        merged_storage(control)
+        assert any(r.levelno == logging.INFO for r in handler.records)
+        handler.records.clear()
+        data = tmp_path / "demos"
+        shutil.copytree(demos, data)
+        shutil.rmtree(data / "buffer")  # train rebuilds it
+        run(data, tmp_path / "run", steps=1)
+        assert (data / "buffer").is_dir()
+        assert [r.getMessage() for r in handler.records if r.levelno < logging.WARNING] == []
+    finally:
+        logger.removeHandler(handler)

@@ -18,9 +18,12 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -272,20 +275,44 @@ def train(config: ImitationConfig) -> dict:
     Every random stream is seeded from ``config.train.seed`` before the policy is built, so the
     initial weights, the batches, the chunk targets and the flow noise are functions of the seed:
     with one thread, two runs of the same config give bit-identical weights (several threads
-    may reorder float reductions; see ``tests/test_reproducibility.py``)."""
-    batches = EpisodeBatches(config.data, config.train.batch_size)
-    policy_config = config.policy.for_data(batches)
-    seed_all(config.train.seed)  # the initial weights are a function of the seed alone
-    policy = policy_config.build()
-    policy.set_normalization(dataset_stats(config.data)[keys.ACTION])
-    out = Path(config.train.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    resolved = dataclasses.replace(config, policy=policy_config)
-    write_json_atomic(out / "run_config.json", _jsonable(dataclasses.asdict(resolved)))
-    trainer = Trainer(
-        policy, policy.loss, batches, config.train, model_config=policy_config.to_dict()
-    )
-    return trainer.fit(resume=config.resume)
+    may reorder float reductions; see ``tests/test_reproducibility.py``). TorchRL's INFO lines
+    (one per storage it writes, e.g. when the dataset's merged buffer is rebuilt) are held back
+    during the run so that they do not break the progress bar.
+    """
+    with quiet_torchrl():
+        batches = EpisodeBatches(config.data, config.train.batch_size)
+        policy_config = config.policy.for_data(batches)
+        seed_all(config.train.seed)  # the initial weights are a function of the seed alone
+        policy = policy_config.build()
+        policy.set_normalization(dataset_stats(config.data)[keys.ACTION])
+        out = Path(config.train.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        resolved = dataclasses.replace(config, policy=policy_config)
+        write_json_atomic(out / "run_config.json", _jsonable(dataclasses.asdict(resolved)))
+        trainer = Trainer(
+            policy, policy.loss, batches, config.train, model_config=policy_config.to_dict()
+        )
+        return trainer.fit(resume=config.resume)
+
+
+@contextlib.contextmanager
+def quiet_torchrl() -> Iterator[None]:
+    """Within the block, the ``torchrl`` logger shows warnings and errors only (its level is
+    restored after).
+
+    Examples:
+        >>> import logging
+        >>> with quiet_torchrl():
+        ...     logging.getLogger("torchrl").isEnabledFor(logging.INFO)
+        False
+    """
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def load_policy(path: str | os.PathLike, *, ema: bool = True) -> ReCATPolicy:
