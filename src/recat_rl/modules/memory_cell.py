@@ -1,27 +1,33 @@
-"""``MemoryCell``: any memory mixer as a TorchRL recurrent TensorDict module.
+"""``MemoryCell``: any memory mixer as a drop-in for TorchRL's ``GRUModule`` / ``LSTMModule``.
 
-The pattern is TorchRL's :class:`~torchrl.modules.LSTMModule`: the cell reads its input, the
-``"is_init"`` flag (from :class:`~torchrl.envs.InitTracker`) and its recurrent state from the
-tensordict, and writes its output and the updated state to ``("next", <state key>)``.
-:meth:`MemoryCell.make_tensordict_primer` gives the env the state specs.
+The cell reads its input, the ``"is_init"`` flag (from :class:`~torchrl.envs.InitTracker`) and
+its recurrent state from the tensordict, and writes its output and the updated state to
+``("next", <state key>)``; :meth:`MemoryCell.make_tensordict_primer` gives the env the state
+specs. A program that runs with ``GRUModule`` runs unchanged with a ``MemoryCell`` and means the
+same thing (TorchRL's semantics, checked side by side in ``tests/test_torchrl_dropin.py``):
 
-Two modes, chosen by TorchRL's global :func:`torchrl.modules.set_recurrent_mode`:
+* **a missing state key reads as zeros** (in both modes);
+* **sequential mode** (default; collectors, inference): every leading dim is batch (also a
+  ``[B, T]`` tensordict with a ``"time"`` dim); one ``step`` per entry, from the stored state,
+  zeroed where ``is_init`` is true;
+* **recurrent mode** (:func:`torchrl.modules.set_recurrent_mode`; losses, value estimators):
+  the last dim is time (``[T]``, ``[B, T]``, ``[*B, T]``; a flat ``[B*T]`` slice sample is one
+  row). Each row is cut at every ``is_init``; each piece starts from the state stored at its
+  first step (collectors store zeros at resets, a replay slice that starts mid-episode stores
+  the carried state) and runs as one chunked scan. ``("next", key)`` holds the exact state at
+  the end of every piece (the step before each ``is_init``, and the last step), zeros elsewhere;
+* **functional calls** (``torch.func.functional_call``, ``vmap`` over stacked parameters as in
+  TorchRL's ensembles): no in-place operation touches inputs or parameters.
 
-* **sequential** (default; collectors, inference): input ``[*B]``, one ``step`` per row; the
-  state is zeroed where ``is_init`` is true.
-* **recurrent** (losses, training): input ``[*B, T]``; one chunked scan per row, starting from
-  the state stored at the row's first step (zero at a true episode start, the carried state for
-  a replay slice that starts mid-episode; TorchRL's ``SliceSampler`` marks every slice start
-  with ``is_init``, and the stored state is used there), with every later ``is_init`` as a
-  reset. The state
-  written to ``("next", key)`` is exact at the last step of each row and zero elsewhere (as in
-  TorchRL's cells): an intermediate SSM state is never materialised. Within a row a segment
-  that ends before a reset needs no state, since the reset zeroes it.
+What stays checked: a state of the wrong shape (e.g. a primer from another module) and an input
+of the wrong width are ``ValueError`` s naming the key. ``strict=True`` adds two opt-in checks:
+a missing state on a row that does not start an episode is a ``KeyError`` (instead of zeros),
+and a ``"time"`` dim outside recurrent mode is a ``ValueError`` (instead of batch).
 
-A state key that is absent from the tensordict (for instance a KV cache kept out of replay
-storage, see :meth:`MemoryCell.state_keys`) is read as zeros if every row starts an episode at
-its first step (``is_init``), and is an error otherwise. Sample such data with
-``SliceSampler(..., init_key=None)``, so that ``is_init`` marks only true episode starts.
+A KV cache kept out of replay storage (see ``RecurrentMemory.exclude_cache_transform``) reads as
+zeros, which is exact only at true episode starts: sample such data with
+``SliceSampler(..., init_key=None)`` from whole episodes, and set ``strict=True`` to refuse a
+slice that starts mid-episode without its cache.
 
 Examples:
     >>> import torch
@@ -29,16 +35,20 @@ Examples:
     >>> from torchrl.modules import set_recurrent_mode
     >>> cell = MemoryCell("mamba2", 32, in_key="x", out_key="y", state_key_prefix=("mem",),
     ...                   d_state=16, head_dim=16)
-    >>> td = TensorDict({"x": torch.randn(4, 32), "is_init": torch.ones(4, 1, dtype=torch.bool)}, [4])
-    >>> out = cell(td)
+    >>> td = TensorDict({"x": torch.randn(4, 32), "is_init": torch.zeros(4, 1, dtype=torch.bool)}, [4])
+    >>> out = cell(td)  # no state in td: zeros, as GRUModule
     >>> out["y"].shape, out["next", "mem", "ssm"].shape
     (torch.Size([4, 32]), torch.Size([4, 4, 16, 16]))
-    >>> seq = TensorDict({"x": torch.randn(4, 10, 32),
-    ...                   "is_init": torch.zeros(4, 10, 1, dtype=torch.bool)}, [4, 10])
+    >>> seq = TensorDict({"x": torch.randn(2, 6, 32),
+    ...                   "is_init": torch.zeros(2, 6, 1, dtype=torch.bool)}, [2, 6])
     >>> seq["is_init"][:, 0] = True
+    >>> seq["is_init"][0, 3] = True  # row 0 holds two pieces: steps 0-2 and 3-5
     >>> with set_recurrent_mode(True):
-    ...     cell(seq)["y"].shape
-    torch.Size([4, 10, 32])
+    ...     nxt = cell(seq)["next", "mem", "ssm"]
+    >>> [bool(nxt[0, t].any()) for t in range(6)]  # exact state at the end of every piece
+    [False, False, True, False, False, True]
+    >>> cell(seq)["y"].shape  # outside recurrent mode every leading dim is batch
+    torch.Size([2, 6, 32])
 """
 
 from __future__ import annotations
@@ -63,7 +73,8 @@ def _as_tuple(key: NestedKey) -> tuple[str, ...]:
 
 
 class MemoryCell(TensorDictModuleBase):
-    """A mixer (``rule`` name or built :class:`~recat_rl.nn.mixer.Mixer`) as a recurrent module.
+    """A mixer (``rule`` name or built :class:`~recat_rl.nn.mixer.Mixer`) as a recurrent module
+    with ``GRUModule``'s contract (see the module docstring).
 
     Args:
         rule: an update rule name for :func:`recat_rl.nn.build_mixer`, or a built mixer.
@@ -71,6 +82,8 @@ class MemoryCell(TensorDictModuleBase):
         in_key / out_key: input and output keys (default ``("recat","z")`` / ``("recat","m")``).
         state_key_prefix: the state of mixer entry ``e`` lives at ``(*state_key_prefix, *e)``.
         is_init_key: the episode-start flag written by :class:`~torchrl.envs.InitTracker`.
+        strict: opt-in checks (also settable later as ``cell.strict``): refuse a missing state on
+            a row that does not start an episode, and a ``"time"`` dim outside recurrent mode.
         **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...).
     """
 
@@ -83,6 +96,7 @@ class MemoryCell(TensorDictModuleBase):
         out_key: NestedKey = keys.M,
         state_key_prefix: Sequence[str] = (*keys.MEMORY, "cell"),
         is_init_key: NestedKey = keys.IS_INIT,
+        strict: bool = False,
         **options,
     ) -> None:
         super().__init__()
@@ -99,9 +113,11 @@ class MemoryCell(TensorDictModuleBase):
             (*prefix, *_as_tuple(k)): spec for k, spec in self.mixer.state_shapes().items()
         }
         self._mixer_keys = {(*prefix, *_as_tuple(k)): k for k in self.mixer.state_shapes()}
+        self._next_keys = {k: ("next", *k) for k in self._state_specs}
         self.in_key, self.out_key, self.is_init_key = in_key, out_key, is_init_key
+        self.strict = strict
         self.in_keys = [in_key, is_init_key, *self._state_specs]
-        self.out_keys = [out_key, *[("next", *k) for k in self._state_specs]]
+        self.out_keys = [out_key, *self._next_keys.values()]
 
     @property
     def d_model(self) -> int:
@@ -134,96 +150,163 @@ class MemoryCell(TensorDictModuleBase):
             raise ValueError(
                 f"{self.is_init_key!r}: expected shape {[*td.shape, 1]}, got {list(is_init.shape)}"
             )
-        return is_init.bool()
+        return is_init if is_init.dtype == torch.bool else is_init.bool()
 
-    def _read_state(self, td: TensorDictBase, starts_episode: torch.Tensor) -> TensorDict:
-        """The state at the rows of ``td`` (``[N]``), zeros for absent keys at episode starts.
+    def _input(self, td: TensorDictBase) -> torch.Tensor:
+        x = td.get(self.in_key, None)
+        if x is None:
+            raise KeyError(f"{self.in_key!r}: missing input of shape [*B, {self.d_model}]")
+        if x.shape != (*td.shape, self.d_model):
+            raise ValueError(
+                f"{self.in_key!r}: expected shape {[*td.shape, self.d_model]}, got {list(x.shape)}"
+            )
+        return x
 
-        Present entries are used as they are (no copy): the per-step path allocates nothing here.
+    def _stored_states(
+        self, td: TensorDictBase, starts_episode: torch.Tensor
+    ) -> dict[tuple[str, ...], torch.Tensor | None]:
+        """The stored state entries of ``td`` (``None`` where absent), shape-checked.
+
+        ``starts_episode`` (the ``is_init`` of the rows' first steps) only serves the opt-in
+        ``strict`` check. Present entries are returned as they are (no copy).
         """
-        n = td.shape[0]
-        values, missing = {}, []
+        lead, values = tuple(td.shape), {}
         for key, (shape, _) in self._state_specs.items():
             value = td.get(key, None)
             if value is None:
-                missing.append(key)
-            elif tuple(value.shape) != (n, *shape):
+                if self.strict and not bool(starts_episode.all()):
+                    raise KeyError(
+                        f"{key!r}: recurrent state missing from the tensordict and not every "
+                        "row starts an episode (strict=True); add this module's "
+                        "make_tensordict_primer() to the env, or keep the key in storage"
+                    )
+            elif value.shape != (*lead, *shape):
                 raise ValueError(
-                    f"{key!r}: expected state shape {[n, *shape]}, got {list(value.shape)} "
+                    f"{key!r}: expected state shape {[*lead, *shape]}, got {list(value.shape)} "
                     "(is the env's primer from another module?)"
                 )
-            else:
-                values[self._mixer_keys[key]] = value
-        if missing:
-            if not bool(starts_episode.all()):
-                raise KeyError(
-                    f"{missing[0]!r}: recurrent state missing from the tensordict and not every "
-                    "row starts an episode; add this module's make_tensordict_primer() to the "
-                    "env, or keep the key in storage"
-                )
-            zeros = self.mixer.init_state(n, device=td.device)
-            values.update({self._mixer_keys[k]: zeros[self._mixer_keys[k]] for k in missing})
-        return TensorDict(values, batch_size=[n], device=td.device)
+            values[key] = value
+        return values
+
+    def _zeros(self, key: tuple[str, ...], n: int, device) -> torch.Tensor:
+        shape, dtype = self._state_specs[key]
+        return torch.zeros(n, *shape, dtype=dtype or torch.float32, device=device)
+
+    def _mixer_state(self, entries: dict, n: int, device) -> TensorDict:
+        """The mixer's state TensorDict from ``{state key: [n, ...] tensor or None}``."""
+        values = {
+            self._mixer_keys[k]: self._zeros(k, n, device) if v is None else v
+            for k, v in entries.items()
+        }
+        return TensorDict(values, batch_size=[n], device=device)
 
     # -- forward -------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x = tensordict.get(self.in_key, None)
-        if x is None:
-            raise KeyError(f"{self.in_key!r}: missing input of shape [*B, {self.d_model}]")
         if recurrent_mode():
             return self._forward_recurrent(tensordict)
-        names = tensordict.names if tensordict.ndim else []
-        if "time" in [n for n in names if n is not None]:
-            raise ValueError(
-                f"tensordict: got shape {list(tensordict.shape)} with a 'time' dim outside "
-                "recurrent mode; wrap the call in torchrl.modules.set_recurrent_mode(True)"
-            )
+        if self.strict:
+            names = [n for n in (tensordict.names if tensordict.ndim else []) if n is not None]
+            if "time" in names:
+                raise ValueError(
+                    f"tensordict: got shape {list(tensordict.shape)} with a 'time' dim outside "
+                    "recurrent mode (strict=True); wrap the call in "
+                    "torchrl.modules.set_recurrent_mode(True)"
+                )
         return self._forward_sequential(tensordict)
 
     def _forward_sequential(self, td: TensorDictBase) -> TensorDictBase:
-        flat = td.reshape(-1)
-        x = flat.get(self.in_key)
-        if x.shape[-1] != self.d_model or x.dim() != 2:
-            raise ValueError(
-                f"{self.in_key!r}: expected shape {[*td.shape, self.d_model]}, got {list(td.get(self.in_key).shape)}"
-            )
+        flat = td if td.ndim == 1 else td.reshape(-1)
+        n, device = flat.shape[0], flat.device
+        x = self._input(flat)
         is_init = self._is_init(flat)
-        state = self._read_state(flat, is_init)
-        if bool(is_init.any()):
-            state = state.apply(lambda s: torch.where(is_init.view(-1, *[1] * (s.dim() - 1)), 0, s))
-        y, new = self.mixer.step(x, state)
-        out = {self.out_key: y}
+        stored = self._stored_states(flat, is_init)
+        if bool(is_init.any()):  # zero the state of the rows that start an episode
+            stored = {
+                k: None if v is None else torch.where(is_init.view(-1, *[1] * (v.dim() - 1)), 0, v)
+                for k, v in stored.items()
+            }
+        y, new = self.mixer._step(x, self._mixer_state(stored, n, device))
+        if flat is td:
+            td.set(self.out_key, y)
+            for key, mkey in self._mixer_keys.items():
+                td.set(self._next_keys[key], new[mkey])
+            return td
+        lead = td.shape
+        td.set(self.out_key, y.reshape(*lead, *y.shape[1:]))
         for key, mkey in self._mixer_keys.items():
-            out[("next", *key)] = new[mkey]
-        for k, v in out.items():
-            td.set(k, v.reshape(td.shape + v.shape[1:]))
+            v = new[mkey]
+            td.set(self._next_keys[key], v.reshape(*lead, *v.shape[1:]))
         return td
 
     def _forward_recurrent(self, td: TensorDictBase) -> TensorDictBase:
         if td.ndim == 0:
             raise ValueError("tensordict: recurrent mode needs a time dim, got a 0-d tensordict")
-        shaped = td.unsqueeze(0) if td.ndim == 1 else td.reshape(-1, td.shape[-1])
+        shaped = (
+            td.unsqueeze(0)
+            if td.ndim == 1
+            else td
+            if td.ndim == 2
+            else td.reshape(-1, td.shape[-1])
+        )
         N, T = shaped.shape
-        x = shaped.get(self.in_key)
-        if x.shape[-1] != self.d_model or x.dim() != 3:
-            raise ValueError(
-                f"{self.in_key!r}: expected shape {[*td.shape, self.d_model]}, got {list(td.get(self.in_key).shape)}"
-            )
+        device = shaped.device
+        x = self._input(shaped)
         is_init = self._is_init(shaped)
-        first = shaped[:, 0]
-        state0 = self._read_state(first, is_init[:, 0])
-        reset = is_init.clone()
-        reset[:, 0] = False  # the first step starts from its stored state (zero at true starts)
-        y, final = self.mixer(x, state0, reset)
-        out = {self.out_key: y}
-        for key, mkey in self._mixer_keys.items():
-            f = final[mkey]
-            grid = torch.zeros(N, T, *f.shape[1:], dtype=f.dtype, device=f.device)
-            grid[:, -1] = f
-            out[("next", *key)] = grid
-        for k, v in out.items():
-            td.set(k, v.reshape(td.shape + v.shape[2:]))
+        stored = self._stored_states(shaped, is_init[:, 0])
+        if T > 1 and bool(is_init[:, 1:].any()):
+            y, nxt = self._run_pieces(x, is_init, stored)
+        else:  # one piece per row, from the state stored at its first step
+            state0 = self._mixer_state(
+                {k: None if v is None else v[:, 0] for k, v in stored.items()}, N, device
+            )
+            y, final = self.mixer(x, state0)
+            nxt = {}
+            for key, mkey in self._mixer_keys.items():
+                f = final[mkey]
+                before = torch.zeros(N, T - 1, *f.shape[1:], dtype=f.dtype, device=f.device)
+                nxt[key] = torch.cat([before, f.unsqueeze(1)], dim=1)
+        lead = td.shape
+        td.set(self.out_key, y.reshape(*lead, *y.shape[2:]))
+        for key, v in nxt.items():
+            td.set(self._next_keys[key], v.reshape(*lead, *v.shape[2:]))
         return td
+
+    def _run_pieces(self, x: torch.Tensor, is_init: torch.Tensor, stored: dict):
+        """Rows ``x [N, T, D]`` cut at every ``is_init``: each piece runs from the state stored
+        at its first step; pieces of one length run as one batch, so each batch's final state
+        is every piece's exact end state. Returns ``y [N, T, D]`` and the ``("next", key)``
+        grids ``[N, T, ...]`` (end states at piece ends, zeros elsewhere), all out of place."""
+        N, T, D = x.shape
+        device = x.device
+        starts = torch.cat([torch.ones_like(is_init[:, :1]), is_init[:, 1:]], dim=1).reshape(-1)
+        first = starts.nonzero().squeeze(-1)  # [P] flat index of each piece's first step
+        length = torch.diff(first, append=first.new_full((1,), N * T))
+        x_flat = x.reshape(N * T, D)
+        flat_stored = {
+            k: None if v is None else v.reshape(N * T, *v.shape[2:]) for k, v in stored.items()
+        }
+        steps, ys, ends, finals = [], [], [], {k: [] for k in self._mixer_keys}
+        for n in length.unique().tolist():
+            sel = first[length == n]  # the pieces of length n
+            idx = sel.unsqueeze(1) + torch.arange(n, device=device)  # [P_n, n]
+            state0 = self._mixer_state(
+                {k: None if v is None else v[sel] for k, v in flat_stored.items()}, len(sel), device
+            )
+            y, final = self.mixer(x_flat[idx], state0)
+            steps.append(idx.reshape(-1))
+            ys.append(y.reshape(-1, D))
+            ends.append(sel + n - 1)
+            for key, mkey in self._mixer_keys.items():
+                finals[key].append(final[mkey])
+        order = torch.argsort(torch.cat(steps))
+        y = torch.cat(ys)[order].reshape(N, T, D)
+        end = torch.cat(ends)
+        nxt = {}
+        for key, fs in finals.items():
+            f = torch.cat(fs)
+            grid = torch.zeros(N * T, *f.shape[1:], dtype=f.dtype, device=device)
+            nxt[key] = grid.index_put((end,), f).reshape(N, T, *f.shape[1:])
+        return y, nxt
 
 
 def make_memory_cell(
