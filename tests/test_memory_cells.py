@@ -173,8 +173,11 @@ def test_kv_cache_kept_out_of_storage_with_whole_episode_slices():
     sample = rb.sample().reshape(4, L)
     assert sample["is_init"][:, 0].all()
     torch.testing.assert_close(replay(policy, sample), sample["logits"], atol=1e-4, rtol=1e-4)
-    # a slice that starts mid-episode cannot be replayed without the cache, and says why
-    with pytest.raises(KeyError, match=r"block1.*missing"):
+    # by default (TorchRL's) a missing cache reads as zeros; strict=True refuses a slice that
+    # starts mid-episode without its cache, and says why
+    replay(policy, sample[:, 1:])
+    memory.strict = True
+    with pytest.raises(KeyError, match=r"block1.*missing.*strict=True"):
         replay(policy, sample[:, 1:])
 
 
@@ -183,10 +186,12 @@ def test_bad_input_names_the_key():
     td = TensorDict(
         {"embed": torch.randn(2, D), "is_init": torch.zeros(2, 1, dtype=torch.bool)}, [2]
     )
+    cell(td.clone())  # TorchRL's default: an absent state is the zero state
+    cell.strict = True  # opt-in: refuse it mid-episode
     with pytest.raises(KeyError, match=r"\('mem', 'ssm'\).*make_tensordict_primer"):
         cell(td.clone())
     td["is_init"][:] = True
-    cell(td.clone())  # at episode starts an absent state is the zero state
+    cell(td.clone())  # at episode starts an absent state is the zero state, also strict
     bad = td.clone()
     bad["mem", "ssm"] = torch.zeros(2, 3, 8, 8)
     bad["mem", "conv"] = torch.zeros(2, 3, cell.mixer.conv.channels)
@@ -198,8 +203,11 @@ def test_bad_input_names_the_key():
         {"embed": torch.randn(2, 5, D), "is_init": torch.ones(2, 5, 1, dtype=torch.bool)}, [2, 5]
     )
     seq.names = [None, "time"]
-    with pytest.raises(ValueError, match="outside recurrent mode.*set_recurrent_mode"):
+    with pytest.raises(ValueError, match="outside recurrent mode.*strict=True.*set_recurrent_mode"):
         cell(seq)
+    cell.strict = False
+    assert cell(seq)["features"].shape == (2, 5, D)  # TorchRL's default: every dim is batch
+    cell.strict = True
     with pytest.raises(ValueError, match="'embed': expected shape"):
         cell(TensorDict({"embed": torch.randn(2, D + 1), "is_init": td["is_init"]}, [2]))
 

@@ -14,6 +14,10 @@ Full-cache rule (sliding window): when the cache is full the oldest entry is dro
 
 Attention over the whole episode is the special case ``L >=`` episode length.
 
+Non-finite inputs stay causal: a NaN or inf in ``q, k, v`` at step ``t`` reaches only the
+queries that attend to ``t`` (steps after ``t`` in its episode and window), never earlier steps
+nor steps after the next reset (masking with ``where``, not multiplication by zero).
+
 Resets: ``reset[b, t] = True`` starts a new episode at ``t``: from ``t`` on the cache and the
 steps before ``t`` are invisible (a block-causal mask) and the position restarts at 0. The step
 form takes no reset: the caller zeroes the cache of a row that starts a new episode
@@ -186,6 +190,10 @@ def causal_attention_chunked(
     age = _age(cache.pos, L)  # [B, L]: slot i was written age + 1 steps before step 0
     ck, cv = cache.k.to(q.dtype), cache.v.to(q.dtype)
     cache_used = bool(cache.length.any())  # skip an empty cache (a sequence from episode start)
+    # one sync: non-finite keys/values need the masked path (see _masked_attention)
+    finite = bool(torch.isfinite(k).all() & torch.isfinite(v).all())
+    if cache_used:
+        finite = finite and bool(torch.isfinite(ck).all() & torch.isfinite(cv).all())
     outs = []
     for t0 in range(0, T, block_size):
         t1 = min(T, t0 + block_size)
@@ -205,7 +213,8 @@ def causal_attention_chunked(
             )  # [B, Q, L]
             seq_mask = torch.cat([cache_mask, seq_mask], dim=2)
             keys, values = torch.cat([ck, keys], dim=1), torch.cat([cv, values], dim=1)
-        o = F.scaled_dot_product_attention(
+        attend = F.scaled_dot_product_attention if finite else _masked_attention
+        o = attend(
             q[:, t0:t1].transpose(1, 2),
             keys.transpose(1, 2),
             values.transpose(1, 2),
@@ -214,6 +223,28 @@ def causal_attention_chunked(
         )
         outs.append(o.transpose(1, 2))
     return torch.cat(outs, dim=1), _pack_chunk(cache, k, v, start[:, -1])
+
+
+def _masked_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    attn_mask: torch.Tensor,
+    scale: float | None,
+) -> torch.Tensor:
+    """``scaled_dot_product_attention`` for keys/values with non-finite entries, causal under
+    NaN: SDPA adds the mask to the scores and multiplies masked values by a zero weight, so one
+    NaN key or value spoils every query. Here non-finite keys/values are replaced by zeros with
+    ``where`` before attending, and a query whose mask shows one gets NaN (what attending to it
+    gives); queries that cannot see it are untouched. ``q, k, v [B, H, S, Dh]``, mask
+    ``[B, 1, Q, S]``.
+    """
+    bad = ~(torch.isfinite(k).all(-1) & torch.isfinite(v).all(-1))  # [B, H, S]
+    k, v = (torch.where(bad.unsqueeze(-1), 0.0, t) for t in (k, v))
+    o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=scale)
+    sees_bad = (attn_mask & bad.unsqueeze(-2)).any(-1, keepdim=True)  # [B, H, Q, 1]
+    return torch.where(sees_bad, float("nan"), o)
 
 
 def _age(pos: torch.Tensor, L: int) -> torch.Tensor:
