@@ -72,6 +72,20 @@ def _as_tuple(key: NestedKey) -> tuple[str, ...]:
     return key if isinstance(key, tuple) else (key,)
 
 
+def _place(rows: int, index: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``[rows, *values.shape[1:]]`` zeros holding ``values`` at ``index`` (dim 0).
+
+    Written in place into the fresh zeros (an out-of-place ``index_put`` would copy the whole
+    grid once more), except under ``torch.func`` transforms (``vmap``), where the values are
+    wrapped tensors that cannot be written into a plain one.
+    """
+    grid = values.new_zeros(rows, *values.shape[1:])
+    if torch._C._functorch.is_functorch_wrapped_tensor(values):
+        return grid.index_put((index,), values)
+    grid[index] = values
+    return grid
+
+
 class MemoryCell(TensorDictModuleBase):
     """A mixer (``rule`` name or built :class:`~recat_rl.nn.mixer.Mixer`) as a recurrent module
     with ``GRUModule``'s contract (see the module docstring).
@@ -84,6 +98,11 @@ class MemoryCell(TensorDictModuleBase):
         is_init_key: the episode-start flag written by :class:`~torchrl.envs.InitTracker`.
         strict: opt-in checks (also settable later as ``cell.strict``): refuse a missing state on
             a row that does not start an episode, and a ``"time"`` dim outside recurrent mode.
+        next_state: write the ``("next", key)`` grids in recurrent mode (default, TorchRL's
+            contract; step_mdp-style consumers and unshifted GAE read them). ``False`` (also
+            settable as ``cell.next_state``) skips them for losses that never read them: the
+            grid is ``T`` states per row, which for a large state (an SSM's ``[H, P, N]``, a KV
+            cache) costs more memory traffic than the scan itself.
         **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...).
     """
 
@@ -97,6 +116,7 @@ class MemoryCell(TensorDictModuleBase):
         state_key_prefix: Sequence[str] = (*keys.MEMORY, "cell"),
         is_init_key: NestedKey = keys.IS_INIT,
         strict: bool = False,
+        next_state: bool = True,
         **options,
     ) -> None:
         super().__init__()
@@ -115,7 +135,7 @@ class MemoryCell(TensorDictModuleBase):
         self._mixer_keys = {(*prefix, *_as_tuple(k)): k for k in self.mixer.state_shapes()}
         self._next_keys = {k: ("next", *k) for k in self._state_specs}
         self.in_key, self.out_key, self.is_init_key = in_key, out_key, is_init_key
-        self.strict = strict
+        self.strict, self.next_state = strict, next_state
         self.in_keys = [in_key, is_init_key, *self._state_specs]
         self.out_keys = [out_key, *self._next_keys.values()]
 
@@ -225,17 +245,18 @@ class MemoryCell(TensorDictModuleBase):
                 k: None if v is None else torch.where(is_init.view(-1, *[1] * (v.dim() - 1)), 0, v)
                 for k, v in stored.items()
             }
-        y, new = self.mixer._step(x, self._mixer_state(stored, n, device))
-        if flat is td:
-            td.set(self.out_key, y)
-            for key, mkey in self._mixer_keys.items():
-                td.set(self._next_keys[key], new[mkey])
-            return td
+        state = {
+            self._mixer_keys[k]: self._zeros(k, n, device) if v is None else v
+            for k, v in stored.items()
+        }
+        y, new = self.mixer.step_entries(x, state)
         lead = td.shape
-        td.set(self.out_key, y.reshape(*lead, *y.shape[1:]))
+        if flat is not td:
+            y = y.reshape((*lead, *y.shape[1:]))
+        td.set(self.out_key, y)
         for key, mkey in self._mixer_keys.items():
             v = new[mkey]
-            td.set(self._next_keys[key], v.reshape(*lead, *v.shape[1:]))
+            td.set(self._next_keys[key], v if flat is td else v.reshape((*lead, *v.shape[1:])))
         return td
 
     def _forward_recurrent(self, td: TensorDictBase) -> TensorDictBase:
@@ -260,15 +281,16 @@ class MemoryCell(TensorDictModuleBase):
                 {k: None if v is None else v[:, 0] for k, v in stored.items()}, N, device
             )
             y, final = self.mixer(x, state0)
+            last = torch.arange(T - 1, N * T, T, device=device)  # flat index of each row's end
             nxt = {}
-            for key, mkey in self._mixer_keys.items():
-                f = final[mkey]
-                before = torch.zeros(N, T - 1, *f.shape[1:], dtype=f.dtype, device=f.device)
-                nxt[key] = torch.cat([before, f.unsqueeze(1)], dim=1)
+            if self.next_state:
+                for key, mkey in self._mixer_keys.items():
+                    f = final[mkey]
+                    nxt[key] = _place(N * T, last, f).view(N, T, *f.shape[1:])
         lead = td.shape
-        td.set(self.out_key, y.reshape(*lead, *y.shape[2:]))
+        td.set(self.out_key, y.reshape((*lead, *y.shape[2:])))
         for key, v in nxt.items():
-            td.set(self._next_keys[key], v.reshape(*lead, *v.shape[2:]))
+            td.set(self._next_keys[key], v.reshape((*lead, *v.shape[2:])))
         return td
 
     def _run_pieces(self, x: torch.Tensor, is_init: torch.Tensor, stored: dict):
@@ -302,10 +324,10 @@ class MemoryCell(TensorDictModuleBase):
         y = torch.cat(ys)[order].reshape(N, T, D)
         end = torch.cat(ends)
         nxt = {}
-        for key, fs in finals.items():
-            f = torch.cat(fs)
-            grid = torch.zeros(N * T, *f.shape[1:], dtype=f.dtype, device=device)
-            nxt[key] = grid.index_put((end,), f).reshape(N, T, *f.shape[1:])
+        if self.next_state:
+            for key, fs in finals.items():
+                f = torch.cat(fs)
+                nxt[key] = _place(N * T, end, f).view(N, T, *f.shape[1:])
         return y, nxt
 
 

@@ -27,7 +27,7 @@ from torch import nn
 from recat_rl.nn.conv import ShortConv
 from recat_rl.nn.mixer import Mixer, StateShapes
 from recat_rl.nn.norm import GatedRMSNorm
-from recat_rl.ops.ssd import ssd_chunked, ssd_step
+from recat_rl.ops.ssd import ssd_chunked
 
 
 def init_dt_bias(heads: int, dt_min: float = 1e-3, dt_max: float = 0.1) -> torch.Tensor:
@@ -135,10 +135,26 @@ class Mamba2(Mixer):
         return self._out(y.to(x.dtype), z), new
 
     def _step(self, x, state):
+        y, new = self.step_entries(x, state)
+        return y, TensorDict(new, batch_size=state.batch_size)
+
+    def step_entries(self, x, state):
+        """One step written out for speed (the math of ``ssd_step``, heads batched, the group's
+        ``B``/``C`` broadcast instead of repeated, a fused RMS norm): ``h = exp(dt A) h +
+        dt x B^T``, ``y = h C + D x``."""
+        n, H, P, N, G = x.shape[0], self.n_heads, self.head_dim, self.d_state, self.n_groups
+        h0 = state["ssm"]
         z, xbc, dt = self._split(self.in_proj(x))
         xbc, conv_state = self.conv.step(xbc, state["conv"])
-        xs, B, C = self._heads(F.silu(xbc))
-        dt = F.softplus(dt + self.dt_bias)
-        y, ssm = ssd_step(xs, dt, -self.A_log.exp(), B, C, state["ssm"], D=self.D)
-        new = TensorDict({"ssm": ssm, "conv": conv_state}, batch_size=state.batch_size)
-        return self._out(y.to(x.dtype), z), new
+        xs, B, C = torch.split(F.silu(xbc), [self.d_inner, G * N, G * N], dim=-1)
+        if h0.dtype != x.dtype:  # the state accumulates in its own (float32/64) dtype
+            xs, B, C, dt = (t.to(h0.dtype) for t in (xs, B, C, dt))
+        dt = F.softplus(dt + self.dt_bias).view(n, G, H // G, 1, 1)
+        xs = xs.view(n, G, H // G, P, 1)
+        h = h0.view(n, G, H // G, P, N) * torch.exp(dt * -self.A_log.exp().view(G, H // G, 1, 1))
+        h = torch.addcmul(h, xs * dt, B.view(n, G, 1, 1, N))
+        y = torch.matmul(h.view(n, G, -1, N), C.view(n, G, N, 1)).view(n, H, P)
+        y = torch.addcmul(y, xs.view(n, H, P), self.D.unsqueeze(-1)).to(x.dtype).flatten(-2)
+        g = (y * F.silu(z)).view(n, G, -1)  # GatedRMSNorm, fused per group
+        y = F.rms_norm(g, (g.shape[-1],), eps=self.norm.eps).view(n, -1) * self.norm.weight
+        return self.out_proj(y), {"ssm": h.view(n, H, P, N), "conv": conv_state}

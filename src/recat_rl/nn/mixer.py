@@ -120,6 +120,19 @@ class Mixer(nn.Module, abc.ABC):
         self.check_state(state, x.shape[0])
         return self._step(x, state)
 
+    def step_entries(
+        self, x: torch.Tensor, state: dict[StateKey, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[StateKey, torch.Tensor]]:
+        """``step`` on a plain dict of state entries (keys as in :meth:`state_shapes`), unchecked.
+
+        The per-step hot path of :class:`~recat_rl.modules.memory_cell.MemoryCell`, which checks
+        the entries itself; it saves building TensorDicts. Rules override it with their step
+        (and define ``_step`` through it); the default wraps ``_step``.
+        """
+        td = TensorDict({_as_tuple(k): v for k, v in state.items()}, batch_size=[x.shape[0]])
+        y, new = self._step(x, td)
+        return y, {k: new[k] for k in state}
+
     @staticmethod
     def _state_dtype(x: torch.Tensor) -> torch.dtype:
         """States accumulate in float32 unless the input is float64."""

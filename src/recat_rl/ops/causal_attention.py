@@ -190,10 +190,12 @@ def causal_attention_chunked(
     age = _age(cache.pos, L)  # [B, L]: slot i was written age + 1 steps before step 0
     ck, cv = cache.k.to(q.dtype), cache.v.to(q.dtype)
     cache_used = bool(cache.length.any())  # skip an empty cache (a sequence from episode start)
-    # one sync: non-finite keys/values need the masked path (see _masked_attention)
-    finite = bool(torch.isfinite(k).all() & torch.isfinite(v).all())
-    if cache_used:
-        finite = finite and bool(torch.isfinite(ck).all() & torch.isfinite(cv).all())
+    # one sync: non-finite keys/values need the masked path (see _masked_attention), and so
+    # do torch.func transforms (vmap), under which the check cannot be read on the host
+    tensors = (k, v, ck, cv) if cache_used else (k, v)
+    finite = not any(map(torch._C._functorch.is_functorch_wrapped_tensor, tensors)) and bool(
+        torch.stack([torch.isfinite(t).all() for t in tensors]).all()
+    )
     outs = []
     for t0 in range(0, T, block_size):
         t1 = min(T, t0 + block_size)
