@@ -162,7 +162,22 @@ class DeltaMixerBase(Mixer):
         return self._mix(x, state, reset, step=False)
 
     def _step(self, x, state):
-        return self._mix(x, state, None, step=True)
+        y, new = self.step_entries(x, state)
+        return y, TensorDict(new, batch_size=[x.shape[0]], device=x.device)
+
+    def step_entries(self, x, state):
+        """The step of ``_mix`` with fewer ops: q and k normalized in one call, the output
+        norm as one fused ``rms_norm``; the update is the rule's step kernel."""
+        n, H, K, V = x.shape[0], self.num_heads, self.head_dim, self.head_v_dim
+        qkv, conv = self.qkv_conv.step(self.qkv_proj(x), state["conv"])
+        qkv = F.silu(qkv)
+        q, k = l2_normalize(qkv[:, : 2 * self.key_dim].view(n, 2, H, K)).unbind(1)
+        v = qkv[:, 2 * self.key_dim :].view(n, H, V)
+        o, ssm = self.step_kernel(q, k, v, *self.gates(x), state["ssm"])
+        o = F.rms_norm(o, (V,), self.o_norm.weight, self.o_norm.eps)
+        gate = self.output_gate(self.g_proj(x).view(n, H, V))
+        y = self.o_proj((o * gate).flatten(-2))
+        return y, {"ssm": ssm.to(state["ssm"].dtype), "conv": conv}
 
     def extra_repr(self) -> str:
         return (
