@@ -122,6 +122,17 @@ def test_missing_state_reads_as_zeros(kind):
 
 
 @pytest.mark.parametrize("kind", MODULES)
+def test_is_init_zeroes_a_stored_state_in_sequential_mode(kind):
+    cell = cell_of(kind)
+    _, _, carried = step_by_step(cell, sequence(2, 3))
+    td = TensorDict({"x": torch.randn(2, D), "is_init": torch.tensor([[True], [False]])}, [2])
+    fresh = cell(td.clone().update(zero_state(cell, (2,))))["y"]
+    got = cell(td.clone().update({k: v[:, -1] for k, v in carried.items()}))["y"]
+    torch.testing.assert_close(got[0], fresh[0])  # episode start: the stored state is ignored
+    assert not torch.allclose(got[1], fresh[1])  # mid-episode: it is used
+
+
+@pytest.mark.parametrize("kind", MODULES)
 def test_single_steps_carry_state_through_step_mdp(kind):
     cell = cell_of(kind)
     seq = sequence(2, 9)
@@ -170,7 +181,7 @@ def test_flat_slice_sample_equals_batched_slices(kind):
     cell = cell_of(kind)
     B, T = 3, 6
     _, _, carried = step_by_step(cell, sequence(B, 4))  # mid-episode states
-    slices = sequence(B, T, {1: [4]})
+    slices = sequence(B, T)  # [B, T]: one piece per row; flat: a piece per slice
     stored = {
         k: torch.zeros_like(v[:, :1]).expand(B, T, *v.shape[2:]).clone() for k, v in carried.items()
     }
