@@ -47,26 +47,12 @@ def main() -> None:
             r = train(cell, args.frames, seed)
             runs[cell].append(r)
             print(f"seed {seed} {cell:<16}{r['frames_per_s']:>8.0f} frames/s", flush=True)
-    gru = statistics.median(r["frames_per_s"] for r in runs["gru"]) if "gru" in runs else None
-    summary = []
-    for cell, rs in runs.items():
-        fps = statistics.median(r["frames_per_s"] for r in rs)
-        summary.append(
-            dict(
-                cell=cell,
-                params=rs[0]["params"],
-                greedy_return_median=statistics.median(r["greedy_return"] for r in rs),
-                greedy_return=[r["greedy_return"] for r in rs],
-                frames_per_s=[r["frames_per_s"] for r in rs],
-                frames_per_s_median=fps,
-                frames_per_s_vs_gru=None if gru is None else fps / gru,
-            )
-        )
+        path = write_results("ppo_memory_cells", results(args, runs, seed + 1))
     print(
         f"{'cell':<16}{'params':>8}{'greedy return (median)':>24}{'per seed':>20}"
         f"{'frames/s':>10}{'vs GRU':>8}"
     )
-    for row in summary:
+    for row in results(args, runs, args.seeds)["summary"]:
         per_seed = " ".join(f"{g:.2f}" for g in row["greedy_return"])
         vs = row["frames_per_s_vs_gru"]
         print(
@@ -74,18 +60,37 @@ def main() -> None:
             f"{per_seed:>20}{row['frames_per_s_median']:>10.0f}"
             + (f"{vs:>8.2f}" if vs is not None else "")
         )
-    path = write_results(
-        "ppo_memory_cells",
-        {
-            "task": "CueRecallEnv(num_cues=2, length 6-10)",
-            "memoryless_optimum": 0.5,
-            "frames": args.frames,
-            "seeds": args.seeds,
-            "summary": summary,
-            "runs": [r for rs in runs.values() for r in rs],
-        },
-    )
     print(f"wrote {path}")
+
+
+def results(args, runs: dict[str, list[dict]], repeats_done: int) -> dict:
+    """The JSON payload after ``repeats_done`` round-robin repeats (written after each one, so
+    that an interrupted run keeps its finished repeats)."""
+    med = statistics.median
+    gru = med(r["frames_per_s"] for r in runs["gru"]) if runs.get("gru") else None
+    summary = []
+    for cell, rs in runs.items():
+        fps = med(r["frames_per_s"] for r in rs)
+        summary.append(
+            dict(
+                cell=cell,
+                params=rs[0]["params"],
+                greedy_return_median=med(r["greedy_return"] for r in rs),
+                greedy_return=[r["greedy_return"] for r in rs],
+                frames_per_s=[r["frames_per_s"] for r in rs],
+                frames_per_s_median=fps,
+                frames_per_s_vs_gru=None if gru is None else fps / gru,
+            )
+        )
+    return {
+        "task": "CueRecallEnv(num_cues=2, length 6-10)",
+        "memoryless_optimum": 0.5,
+        "frames": args.frames,
+        "seeds": args.seeds,
+        "repeats_done": repeats_done,
+        "summary": summary,
+        "runs": [r for rs in runs.values() for r in rs],
+    }
 
 
 if __name__ == "__main__":
