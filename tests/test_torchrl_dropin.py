@@ -300,27 +300,28 @@ def test_collector_batch_replays_in_recurrent_mode(kind):
         torch.testing.assert_close(replay_logits(policy, batch), batch["logits"], **TOL)
 
 
-@pytest.mark.parametrize("shifted", [False, True])
 @pytest.mark.parametrize("kind", MODULES)
-def test_gae_through_a_recurrent_value_network(kind, shifted):
+def test_gae_shifted_and_unshifted_through_a_recurrent_value_network(kind):
     """GAE calls the value network on the root and on the ``"next"`` tensordicts in recurrent
-    mode; the values it computes are the ones the rollout computed step by step."""
+    mode (unshifted: two calls; shifted: one over the root steps and the last next step); the
+    values it computes are the ones the rollout computed step by step."""
     cell = cell_of(kind)
     policy, critic = agent(cell)
     _, batch = collect(cell, policy)
     collected = batch["state_value"].clone()
-    # unshifted GAE vmaps the network over [root, next] unless told not to; GRUModule's
-    # is_init split is data-dependent control flow too, so TorchRL needs deactivate_vmap here
-    gae = GAE(gamma=0.9, lmbda=0.8, value_network=critic, shifted=shifted, deactivate_vmap=True)
-    data = batch.exclude("state_value", ("next", "state_value"))
-    with set_recurrent_mode(True), torch.no_grad():
-        gae(data)
-    torch.testing.assert_close(data["state_value"], collected, **TOL)
-    nxt = data["next", "state_value"]
     cont = ~batch["next", "done"].squeeze(-1)
     cont[:, -1] = False  # the value after the last step was not computed by the rollout
-    torch.testing.assert_close(nxt[:, :-1][cont[:, :-1]], collected[:, 1:][cont[:, :-1]], **TOL)
-    assert torch.isfinite(data["advantage"]).all()
+    for shifted in (False, True):
+        # unshifted GAE vmaps the network over [root, next] unless told not to; GRUModule's
+        # is_init split is data-dependent control flow too, so TorchRL needs deactivate_vmap
+        gae = GAE(gamma=0.9, lmbda=0.8, value_network=critic, shifted=shifted, deactivate_vmap=True)
+        data = batch.exclude("state_value", ("next", "state_value"))
+        with set_recurrent_mode(True), torch.no_grad():
+            gae(data)
+        torch.testing.assert_close(data["state_value"], collected, **TOL)
+        nxt = data["next", "state_value"][:, :-1][cont[:, :-1]]
+        torch.testing.assert_close(nxt, collected[:, 1:][cont[:, :-1]], **TOL)
+        assert torch.isfinite(data["advantage"]).all()
 
 
 @pytest.mark.parametrize("kind", MODULES)
