@@ -157,6 +157,9 @@ def test_resets_mid_sequence_match_step_by_step(kind, pattern):
     torch.testing.assert_close(replay["y"], y, **TOL)
     # the same without stored states: a missing state is the zero state a reset stores
     torch.testing.assert_close(recurrent(cell, seq)["y"], y, **TOL)
+    if hasattr(cell, "next_state"):  # MemoryCell without next-state grids: one scan with resets
+        cell.next_state = False
+        torch.testing.assert_close(recurrent(cell, seq.clone().update(stored))["y"], y, **TOL)
 
 
 @pytest.mark.parametrize("kind", MODULES)

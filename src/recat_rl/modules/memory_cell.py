@@ -102,7 +102,9 @@ class MemoryCell(TensorDictModuleBase):
             contract; step_mdp-style consumers and unshifted GAE read them). ``False`` (also
             settable as ``cell.next_state``) skips them for losses that never read them: the
             grid is ``T`` states per row, which for a large state (an SSM's ``[H, P, N]``, a KV
-            cache) costs more memory traffic than the scan itself.
+            cache) costs more memory traffic than the scan itself. Without it, rows whose inner
+            ``is_init`` steps store zeros (collector batches) also run as one scan with resets
+            instead of one scan per piece length.
         **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...).
     """
 
@@ -274,8 +276,17 @@ class MemoryCell(TensorDictModuleBase):
         x = self._input(shaped)
         is_init = self._is_init(shaped)
         stored = self._stored_states(shaped, is_init[:, 0])
-        if T > 1 and bool(is_init[:, 1:].any()):
-            y, nxt = self._run_pieces(x, is_init, stored)
+        inner = torch.cat([torch.zeros_like(is_init[:, :1]), is_init[:, 1:]], dim=1)
+        if T > 1 and bool(inner.any()):
+            if self.next_state or any(
+                v is not None and bool(v[inner].any()) for v in stored.values()
+            ):
+                y, nxt = self._run_pieces(x, is_init, stored)
+            else:  # no grid wanted and zeros stored at every inner start: one scan with resets
+                state0 = self._mixer_state(
+                    {k: None if v is None else v[:, 0] for k, v in stored.items()}, N, device
+                )
+                y, nxt = self.mixer(x, state0, inner)[0], {}
         else:  # one piece per row, from the state stored at its first step
             state0 = self._mixer_state(
                 {k: None if v is None else v[:, 0] for k, v in stored.items()}, N, device
