@@ -6,7 +6,10 @@
 ``("observation", "image", "side" | "wrist")`` uint8 ``[*B, 3, H, W]``,
 ``("observation", "state")`` float32 ``[*B, 8]``, ``"language_instruction"`` (non-tensor text),
 ``"action"`` float32 ``[*B, 8]``; every step also carries the task's stage fields and
-``"success"`` (from ``info``, shape ``[*B, 1]``) next to ``"reward"`` / ``"done"``.
+``"success"`` (from ``info``, shape ``[*B, 1]``) next to ``"reward"`` / ``"done"``. With
+``video_size`` every step also carries ``"video_frame"`` (non-tensor): the render camera of the
+episodes reset with ``options={"record": True}``, else ``None`` (see
+:mod:`recat_rl.envs.recording`).
 
 The sub-env factory :class:`TaskEnvFactory` is a picklable dataclass, so ``ParallelEnv`` and
 TorchRL's multi-process collectors can rebuild envs in worker processes.
@@ -33,6 +36,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import (
     EnvBase,
     GymEnv,
+    GymWrapper,
     InitTracker,
     ParallelEnv,
     RenameTransform,
@@ -42,6 +46,7 @@ from torchrl.envs import (
 )
 from torchrl.envs.gym_like import default_info_dict_reader
 
+from recat_rl.envs.recording import FrameInfoReader, RecordFrames, check_video_size
 from recat_rl.envs.registry import gym_id, register
 from recat_rl.keys import STATE
 
@@ -74,14 +79,23 @@ class StageInfoReader(default_info_dict_reader):
 
 @dataclass
 class TaskEnvFactory:
-    """Picklable factory of one ``GymEnv`` of a task, with the info reader of its stage fields."""
+    """Picklable factory of one ``GymEnv`` of a task, with the info reader of its stage fields
+    (and, with ``video_size``, the task wrapped in :class:`~recat_rl.envs.recording.RecordFrames`
+    with its frame reader)."""
 
     task: str
     options: dict[str, Any] = field(default_factory=dict)
+    video_size: int | None = None
 
     def __call__(self) -> TransformedEnv:
         register()
-        env = GymEnv(gym_id(self.task), **self.options)
+        if self.video_size is None:
+            env = GymEnv(gym_id(self.task), **self.options)
+        else:
+            # gym.make as GymEnv calls it (GymEnv's default: no passive env checker)
+            task = gym.make(gym_id(self.task), disable_env_checker=True, **self.options)
+            env = GymWrapper(RecordFrames(task, self.video_size))
+            env.set_info_dict_reader(FrameInfoReader())
         stage_fields = env._env.unwrapped.stage_fields
         keys = [*stage_fields, "success"]
         env.set_info_dict_reader(StageInfoReader(keys, spec=_info_spec(stage_fields)))
@@ -95,6 +109,7 @@ def make_env(
     *,
     serial: bool = False,
     seed: int | None = None,
+    video_size: int | None = None,
     **options: Any,
 ) -> EnvBase:
     """A TorchRL env of ``task`` (short name or gym id) with ``num_envs`` sub-envs.
@@ -102,11 +117,14 @@ def make_env(
     ``options`` go to the task's constructor (``instruction``, ``image_size`` (default 64),
     ``render_images``, ``control_hz``, ``max_steps``). ``num_envs > 1`` builds a
     ``ParallelEnv`` (one process per sub-env) or, with ``serial=True``, a ``SerialEnv``.
+    ``video_size`` (px) adds the render camera of recorded episodes (module docstring).
     """
     gym_id(task)  # unknown names fail here, listing the known ones
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs: expected a positive int, got {num_envs!r}")
-    factory = TaskEnvFactory(task, dict(options))
+    if video_size is not None:
+        check_video_size(video_size)
+    factory = TaskEnvFactory(task, dict(options), video_size)
     if num_envs == 1:
         env = factory()
     else:
@@ -124,6 +142,6 @@ def base_task(env: EnvBase) -> gym.Env:
     inner = env
     while isinstance(inner, TransformedEnv):
         inner = inner.base_env
-    if not isinstance(inner, GymEnv):
+    if not isinstance(inner, GymWrapper):
         raise ValueError(f"env: expected a single-env GymEnv from make_env, got {type(inner)}")
     return inner._env.unwrapped

@@ -7,8 +7,10 @@ Layout of ``out_dir``:
 - ``eval.md``: the stage-wise table (the paper's ``tab:steps``) and the summary table (success
   with Wilson intervals, parameters, peak memory, latency / rate, SPARC);
 - ``stages.png``: the stage-wise bar plot;
-- ``videos/<task>_episode<NNN>.mp4``: the side camera of the first ``videos`` episodes of each
-  task, at the control rate.
+- ``videos/<task>_episode<NNN>.mp4``: the first ``videos`` episodes of each task, at the
+  control rate, from the render camera at ``video_size`` px (on ManiSkill: the side camera),
+  with the instruction, the step, the stage reached and the count so far drawn on every frame
+  (:func:`~recat_rl.evaluation.media.write_episode_video`). Only these episodes render it.
 
 Examples:
     >>> import json, tempfile
@@ -27,14 +29,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from recat_rl.evaluation.report import (
-    aggregate,
-    markdown_table,
-    plot_stages,
-    summary_table,
-    write_eval_info,
-    write_video,
-)
+from recat_rl.evaluation.media import plot_stages, write_episode_video
+from recat_rl.evaluation.report import aggregate, markdown_table, summary_table, write_eval_info
 from recat_rl.evaluation.rollout import EpisodeResult, control_hz, run_episodes
 
 
@@ -47,6 +43,7 @@ def evaluate(
     seed: int = 0,
     out_dir: str | os.PathLike,
     videos: int = 2,
+    video_size: int = 256,
     name: str | None = None,
     env_options: dict[str, Any] | None = None,
     max_steps: int | None = None,
@@ -73,15 +70,16 @@ def evaluate(
             seed=seed,
             env_options=env_options,
             record_video=min(videos, episodes),
+            video_size=video_size,
             max_steps=max_steps,
             serial=serial,
         )
         for r in runs:
             if r.frames is not None:
                 path = out / "videos" / f"{r.task}_episode{r.episode:03d}.mp4"
-                write_video(r.frames, path, fps=control_hz(env_options or {}, task))
+                write_episode_video(r, path, control_hz(env_options or {}, task))
                 r.video = str(path.relative_to(out))
-                r.frames = None
+                r.frames = r.frame_stages = None
         results += runs
     aggregated = aggregate(results, policy=policy)
     method = {name or type(policy).__name__: aggregated}

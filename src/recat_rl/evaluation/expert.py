@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase, GymEnv, SerialEnv, TransformedEnv
+from torchrl.envs import EnvBase, GymWrapper, SerialEnv, TransformedEnv
 
 from recat_rl import keys
 from recat_rl.envs import base_task, make_expert
@@ -41,7 +41,7 @@ def task_envs(env: EnvBase) -> list[PandaTaskEnv]:
     inner = env
     while isinstance(inner, TransformedEnv):
         inner = inner.base_env
-    if isinstance(inner, GymEnv):
+    if isinstance(inner, GymWrapper):
         return [base_task(env)]
     if isinstance(inner, SerialEnv):
         if getattr(inner, "_envs", None) is None:

@@ -28,8 +28,12 @@
   (``resource.getrusage``, since the process started: it cannot be reset, and the env
   workers are separate processes); on CUDA ``torch.cuda.max_memory_allocated`` since the
   start of the run.
-- Video: the side camera (``("observation", "image", "side")``, from the reset frame on) of
-  the first ``record_video`` episodes, as ``[T + 1, H, W, 3]`` uint8 (needs rendered images).
+- Video: the first ``record_video`` episodes are reset with ``options={"record": True}`` and
+  their frames kept, from the reset frame on, as ``[T + 1, H, W, 3]`` uint8, with the stage
+  fields and ``"success"`` at each frame (``frame_stages``, for the overlay of
+  :func:`~recat_rl.evaluation.media.annotate`): on the Panda tasks the render camera
+  (``"video_frame"``, ``H = W = video_size``, see :mod:`recat_rl.envs.recording`; no other
+  episode renders it), on ManiSkill the policy's side camera (needs rendered images).
 
 A policy that plans from the simulator (:class:`~recat_rl.evaluation.expert.ExpertPolicy`)
 defines ``bind_env(env)``, called once after the first reset.
@@ -68,6 +72,7 @@ from torchrl.modules.utils import get_primers_from_module
 from recat_rl import keys
 from recat_rl.envs import make_env
 from recat_rl.envs.base import PandaTaskEnv
+from recat_rl.envs.recording import VIDEO_FRAME, check_video_size
 from recat_rl.envs.registry import gym_id, is_maniskill, maniskill_id, task_name
 from recat_rl.evaluation.metrics import joint_sparc
 
@@ -81,8 +86,9 @@ class EpisodeResult:
 
     ``stages`` holds the task's stage fields at the last step (plain ``bool`` / ``int`` /
     ``float``), ``sparc`` the mean joint SPARC (``nan`` when no joint moved or the episode is
-    shorter than 2 steps), ``latency_s`` the policy-call time of each step, ``frames`` the side
-    camera for recorded episodes (else ``None``), ``video`` the path of its mp4 once written.
+    shorter than 2 steps), ``latency_s`` the policy-call time of each step; for recorded
+    episodes (else ``None``) ``frames`` the video frames and ``frame_stages`` the stage fields
+    and ``"success"`` at each of them; ``video`` the path of its mp4 once written.
     """
 
     task: str
@@ -99,6 +105,7 @@ class EpisodeResult:
     memory_kind: str
     latency_s: list[float] = field(default_factory=list, repr=False)
     frames: np.ndarray | None = field(default=None, repr=False)
+    frame_stages: list[dict[str, bool | int | float]] | None = field(default=None, repr=False)
     video: str | None = None
 
 
@@ -112,12 +119,22 @@ class _Running:
     instruction: str = ""
     joints: list[np.ndarray] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
+    frame_stages: list[dict[str, bool | int | float]] = field(default_factory=list)
     latency_s: list[float] = field(default_factory=list)
 
-    def observe(self, td: TensorDictBase) -> None:
+    def observe(self, td: TensorDictBase, fields: dict[str, type]) -> None:
         self.joints.append(td.get(keys.STATE)[:ARM_JOINTS].double().numpy())
-        if self.record:
+        if not self.record:
+            return
+        if VIDEO_FRAME in td.keys():
+            self.frames.append(np.asarray(td.get_non_tensor(VIDEO_FRAME)))
+        else:
             self.frames.append(td.get(SIDE).permute(1, 2, 0).numpy().copy())
+        self.frame_stages.append(_stages(td, {**fields, "success": bool}))
+
+
+def _stages(td: TensorDictBase, fields: dict[str, type]) -> dict[str, bool | int | float]:
+    return {name: kind(td.get(name).item()) for name, kind in fields.items()}
 
 
 def stage_fields(task: str) -> dict[str, type]:
@@ -171,25 +188,38 @@ def _check_int(name: str, value: Any, low: int) -> None:
 
 
 def _env_options(
-    env_options: dict[str, Any] | None, max_steps: int | None, record_video: int
+    env_options: dict[str, Any] | None,
+    max_steps: int | None,
+    record_video: int,
+    video_size: int,
+    task: str,
 ) -> dict[str, Any]:
     options = dict(env_options or {})
-    if "seed" in options:
-        raise ValueError("env_options: 'seed' is set by run_episodes (use its seed argument)")
+    for name in ("seed", "video_size"):
+        if name in options:
+            raise ValueError(f"env_options: {name!r} is set by run_episodes (use its argument)")
     if max_steps is not None:
         _check_int("max_steps", max_steps, 1)
         if "max_steps" in options:
             raise ValueError("max_steps: given both as an argument and in env_options")
         options["max_steps"] = max_steps
-    if record_video and options.get("render_images", True) is False:
-        raise ValueError("record_video: needs rendered images (env_options render_images=True)")
+    check_video_size(video_size)
+    if not record_video:
+        return options
+    if not is_maniskill(task):
+        options["video_size"] = video_size
+    elif options.get("render_images", True) is False:
+        raise ValueError(
+            "record_video: ManiSkill videos show the side camera, which needs rendered images "
+            "(env_options render_images=True)"
+        )
     return options
 
 
 def _finish(
     task: str, run: _Running, last: TensorDictBase, fields: dict[str, type], hz: float, device
 ) -> EpisodeResult:
-    stages = {name: kind(last.get(name).item()) for name, kind in fields.items()}
+    stages = _stages(last, fields)
     joints = np.stack(run.joints)
     score = joint_sparc(np.diff(joints, axis=0) * hz, 1.0 / hz) if len(joints) > 2 else math.nan
     memory, kind = _peak_memory(device)
@@ -208,6 +238,7 @@ def _finish(
         memory_kind=kind,
         latency_s=run.latency_s,
         frames=np.stack(run.frames) if run.record else None,
+        frame_stages=run.frame_stages if run.record else None,
     )
 
 
@@ -220,6 +251,7 @@ def run_episodes(
     seed: int = 0,
     env_options: dict[str, Any] | None = None,
     record_video: int = 0,
+    video_size: int = 256,
     max_steps: int | None = None,
     serial: bool = False,
 ) -> list[EpisodeResult]:
@@ -229,8 +261,9 @@ def run_episodes(
     tensordict) that writes ``"action"``; its primers come from ``make_tensordict_primer()``
     when it has one, else from :func:`torchrl.modules.utils.get_primers_from_module`.
     ``env_options`` go to :func:`~recat_rl.envs.make_env` (``image_size``, ``render_images``,
-    ``instruction``, ``control_hz`` ...); ``max_steps`` overrides the task's episode limit.
-    See the module docstring for the protocol and how each field is measured.
+    ``instruction``, ``control_hz`` ...); ``max_steps`` overrides the task's episode limit;
+    ``video_size`` is the size (px) of the render camera of the ``record_video`` first episodes,
+    independent of the policy's ``image_size``. See the module docstring for the protocol and how each field is measured.
     """
     _check_int("episodes", episodes, 1)
     _check_int("num_envs", num_envs, 1)
@@ -241,7 +274,7 @@ def run_episodes(
     if not callable(policy):
         raise ValueError(f"policy: expected a TorchRL policy (callable), got {type(policy)}")
     name = task_name(task)
-    options = _env_options(env_options, max_steps, record_video)
+    options = _env_options(env_options, max_steps, record_video, video_size, name)
     fields, hz = stage_fields(name), control_hz(options, name)
     device = _device(policy)
     width = min(num_envs, episodes)
@@ -278,15 +311,20 @@ def _roll(
     def start(episode: int) -> _Running:
         return _Running(episode, seed + episode, episode < record_video)
 
+    def reset_kwargs(run: _Running) -> dict[str, Any]:
+        if run.record and not is_maniskill(task):  # the render camera (recat_rl.envs.recording)
+            return {"seed": run.seed, "options": {"record": True}}
+        return {"seed": run.seed}
+
     running: list[_Running | None] = [start(e) for e in range(width)]
     upcoming = iter(range(width, episodes))
     if batched:
-        td = env.reset(list_of_kwargs=[{"seed": r.seed} for r in running])
+        td = env.reset(list_of_kwargs=[reset_kwargs(r) for r in running])
     else:
-        td = env.reset(seed=running[0].seed)
+        td = env.reset(**reset_kwargs(running[0]))
     for i, run in enumerate(running):
         run.instruction = str(row(td, i).get_non_tensor(keys.INSTRUCTION))
-        run.observe(row(td, i))
+        run.observe(row(td, i), fields)
     if callable(getattr(policy, "bind_env", None)):
         policy.bind_env(env)
     results: list[EpisodeResult] = []
@@ -314,7 +352,7 @@ def _roll(
                 continue
             last = row(nxt, i)
             run.latency_s.append(latency)
-            run.observe(last)
+            run.observe(last, fields)
             if bool(last.get("done").item()):
                 results.append(_finish(task, run, last, fields, hz, device))
                 following = next(upcoming, None)
@@ -326,11 +364,11 @@ def _roll(
             continue
         if batched:
             td.set("_reset", torch.tensor([i in resets for i in range(width)]).unsqueeze(-1))
-            seeds = [{"seed": running[i].seed} if i in resets else {} for i in range(width)]
+            seeds = [reset_kwargs(running[i]) if i in resets else {} for i in range(width)]
             td = env.reset(td, list_of_kwargs=seeds)
         else:
-            td = env.reset(seed=running[0].seed)
+            td = env.reset(**reset_kwargs(running[0]))
         for i in resets:
             running[i].instruction = str(row(td, i).get_non_tensor(keys.INSTRUCTION))
-            running[i].observe(row(td, i))
+            running[i].observe(row(td, i), fields)
     return sorted(results, key=lambda r: r.episode)
