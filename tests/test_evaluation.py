@@ -17,6 +17,8 @@ from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from recat_rl.envs import make_env
+from recat_rl.envs.camera import render_image
+from recat_rl.envs.torchrl_env import base_task
 from recat_rl.evaluation import (
     EpisodeResult,
     ExpertPolicy,
@@ -178,6 +180,7 @@ def test_parallel_rollouts_partial_resets_primers_and_frames():
         num_envs=2,
         max_steps=4,
         record_video=3,
+        video_size=32,
         env_options={"image_size": 16},
     )
     assert [(r.seed, r.length, r.truncated, r.success) for r in results] == [
@@ -188,12 +191,13 @@ def test_parallel_rollouts_partial_resets_primers_and_frames():
     # row 0 runs episodes 0 then 2 (its primer state is reset), row 1 idles after episode 1
     assert [row[0] for row in policy.seen] == [0, 1, 2, 3, 0, 1, 2, 3]
     assert [row[1] for row in policy.seen] == [0, 1, 2, 3, 4, 4, 4, 4]
-    assert all(r.frames.shape == (5, 16, 16, 3) and r.frames.dtype == np.uint8 for r in results)
+    assert all(r.frames.shape == (5, 32, 32, 3) and r.frames.dtype == np.uint8 for r in results)
     assert all(len(r.latency_s) == 4 for r in results)
     assert math.isnan(results[0].sparc)  # the arm holds still: no joint moved
     # episode 2 started on a reset worker, from the same layout as a fresh env seeded with 2
     single = make_env("count", image_size=16)
-    first = single.reset(seed=2)["observation", "image", "side"].permute(1, 2, 0).numpy()
+    single.reset(seed=2)
+    first = render_image(base_task(single).client, 32).transpose(1, 2, 0)
     single.close()
     assert np.array_equal(results[2].frames[0], first)
     assert not np.array_equal(results[0].frames[0], results[1].frames[0])
@@ -231,7 +235,6 @@ def test_run_episodes_bad_input():
         (dict(episodes=0), "episodes"),
         (dict(num_envs=0), "num_envs"),
         (dict(episodes=2, record_video=3), "record_video"),
-        (dict(record_video=1, env_options=FAST), "render_images"),
         (dict(env_options={"seed": 3}), "seed"),
         (dict(max_steps=3, env_options={"max_steps": 4}), "max_steps"),
         (dict(max_steps=0), "max_steps"),

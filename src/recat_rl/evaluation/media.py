@@ -20,7 +20,8 @@ Examples:
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+import textwrap
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -102,9 +103,9 @@ def plot_stages(
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
     if title:
-        ax.set_title(title, fontsize=9)
+        ax.set_title("\n".join(textwrap.wrap(title, int(13 * fig.get_figwidth()))), fontsize=8)
     fig.tight_layout()
-    return _write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
 
 
 def write_video(frames: np.ndarray, path: str | os.PathLike, fps: float) -> Path:
@@ -138,7 +139,7 @@ def write_video(frames: np.ndarray, path: str | os.PathLike, fps: float) -> Path
         finally:
             writer.close()
 
-    return _write_atomic(path, encode)
+    return write_atomic(path, encode)
 
 
 def read_video(path: str | os.PathLike) -> tuple[np.ndarray, float]:
@@ -154,8 +155,17 @@ def read_video(path: str | os.PathLike) -> tuple[np.ndarray, float]:
         return np.stack([np.asarray(f)[..., :3] for f in reader]), fps
 
 
-def _write_atomic(path: str | os.PathLike, write) -> Path:
-    """``write(tmp)`` to a temporary file next to ``path``, then rename it to ``path``."""
+def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
+    """Call ``write(tmp)`` on a temporary path next to ``path`` (same suffix), then rename it
+    to ``path`` (``os.replace``): a reader never sees a half-written file; on an error the
+    temporary file is removed and ``path`` is left as it was. Returns ``path``.
+
+    Examples:
+        >>> import tempfile
+        >>> target = Path(tempfile.mkdtemp()) / "note.txt"
+        >>> write_atomic(target, lambda tmp: tmp.write_text("done")).read_text()
+        'done'
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")

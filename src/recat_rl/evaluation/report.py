@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
-from recat_rl.evaluation.media import plot_stages, write_video
+from recat_rl.evaluation.media import plot_stages, write_atomic, write_video
 from recat_rl.evaluation.metrics import latency_stats, wilson_interval
 from recat_rl.evaluation.rollout import EpisodeResult
 from recat_rl.evaluation.stages import TASK_LABELS, check_methods, stage_columns, task_columns
@@ -379,3 +379,171 @@ def summary_table(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str:
     lines = ["| Metric | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
     lines += ["| " + " | ".join([name, *cells]) + " |" for name, cells in rows]
     return "\n".join(lines)
+
+
+def verdict(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str:
+    """One line: each task's success of every method, ``rate% [low, high]`` (Wilson interval).
+
+    Examples:
+        >>> blk = lambda k: {"tasks": {"count": {"episodes": 10, "successes": k,
+        ...     "success_rate": k / 10, "success_ci": list(wilson_interval(k, 10))}}}
+        >>> verdict({"recat": blk(7), "no_memory": blk(1)})
+        'success on count (plant): recat 70% [39.7, 89.2] vs no_memory 10% [1.8, 40.4] (10 rollouts each)'
+    """
+    check_methods(aggregated_by_method)
+    parts = []
+    for task in task_columns(aggregated_by_method):
+        blocks = {
+            m: a["tasks"][task] for m, a in aggregated_by_method.items() if task in a["tasks"]
+        }
+        cells = " vs ".join(
+            f"{m} {_ci(b, 'success_rate', 'success_ci')}" for m, b in blocks.items()
+        )
+        counts = {b["episodes"] for b in blocks.values()}
+        each = f"{counts.pop()} rollouts each" if len(counts) == 1 else "rollouts differ"
+        parts.append(f"{TASK_LABELS.get(task, task)}: {cells} ({each})")
+    return "success on " + "; ".join(parts)
+
+
+def results_aggregated(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{method: aggregated block}`` of a study's results (``table.json``, ``demo.json``).
+
+    A results file with ``"aggregated"`` (``table.json`` of :func:`recat_rl.study.run_study`)
+    gives it as is; one with only ``"success"`` (``{method: {task: rate}}``) and ``"config"``
+    (its ``episodes`` per task and method), as ``demo.json``, gives blocks whose one stage
+    column is success (``k = round(rate * episodes)`` of ``episodes``) with its Wilson interval.
+
+    Examples:
+        >>> agg = results_aggregated({"config": {"episodes": 10},
+        ...                           "success": {"recat": {"count": 0.7}}})
+        >>> agg["recat"]["tasks"]["count"]["stages"]["success"]["count"]
+        7
+        >>> results_aggregated({"config": {}})
+        Traceback (most recent call last):
+        ...
+        ValueError: results: expected "aggregated", or "success" and "config.episodes"; got keys ['config']
+    """
+    if "aggregated" in results:
+        check_methods(results["aggregated"])
+        return dict(results["aggregated"])
+    n = results.get("config", {}).get("episodes")
+    if "success" not in results or not isinstance(n, int) or n < 1:
+        raise ValueError(
+            'results: expected "aggregated", or "success" and "config.episodes"; '
+            f"got keys {sorted(results)}"
+        )
+    aggregated = {}
+    for method, rates in results["success"].items():
+        tasks = {}
+        for task, rate in rates.items():
+            k = round(rate * n)
+            tasks[task] = {
+                "episodes": n,
+                "successes": k,
+                "success_rate": k / n,
+                "success_ci": list(wilson_interval(k, n)),
+                "stages": {"success": {"label": "success", "count": k, "rate": k / n}},
+            }
+        aggregated[method] = {"confidence": 0.95, "tasks": tasks, "average": _average(tasks, 0.95)}
+    return aggregated
+
+
+def results_title(results: Mapping[str, Any], source: str | os.PathLike) -> str:
+    """What a figure drawn from ``results`` came from: the file, the run folder and protocol.
+
+    Examples:
+        >>> results_title({"config": {"out": "runs/demo", "demos": 40, "steps": 600,
+        ...                "episodes": 10}}, "runs/demo/table.json")
+        'runs/demo/table.json (run runs/demo): 40 demos, 600 training steps, 10 held-out starts per task and method'
+    """
+    cfg = results.get("config", {})
+    facts = [
+        f"{cfg[key]} {words}"
+        for key, words in (
+            ("demos", "demos"),
+            ("steps", "training steps"),
+            ("episodes", "held-out starts per task and method"),
+        )
+        if key in cfg
+    ]
+    run = f" (run {cfg['out']})" if "out" in cfg else ""
+    profile = f", profile {results['profile']}" if "profile" in results else ""
+    return f"{source}{run}{profile}: " + ", ".join(facts)
+
+
+def _pair(methods: Sequence[str]) -> list[str]:
+    """ReCAT and the memoryless policy when both ran, else the first two methods."""
+    return ["recat", "no_memory"] if {"recat", "no_memory"} <= set(methods) else list(methods[:2])
+
+
+def _first_episode(eval_dir: Path, task: str) -> dict[str, Any] | None:
+    """The first recorded episode of ``task`` in ``eval_dir/eval_info.json`` (or ``None``)."""
+    info = eval_dir / "eval_info.json"
+    if not info.is_file():
+        return None
+    episodes = json.loads(info.read_text())["per_episode"]
+    recorded = [e for e in episodes if e["task"] == task and e["video"]]
+    return min(recorded, key=lambda e: e["episode"]) if recorded else None
+
+
+def write_study_media(
+    out_dir: str | os.PathLike,
+    results: Mapping[str, Any],
+    eval_dirs: Mapping[tuple[str, str], str | os.PathLike],
+) -> str:
+    """The figures and videos of a study next to its ``table.md``, linked from it; returns what
+    to print: where they are and the :func:`verdict`.
+
+    Writes ``<out_dir>/comparison.png`` (:func:`~recat_rl.evaluation.media.plot_stages` of every
+    method, titled by :func:`results_title`) and, for each task, ``side_by_side_<task>.mp4``:
+    the first recorded rollout of ReCAT and of the memoryless policy (else the first two
+    methods) from ``eval_dirs[(task, method)]`` (an ``evaluate`` folder), when both exist and
+    start from the same seed (the same held-out start). Appends a section linking them and the
+    rollout videos to ``<out_dir>/table.md``.
+    """
+    from recat_rl.evaluation.media import side_by_side, stage_reached
+
+    out = Path(out_dir)
+    aggregated = results_aggregated(results)
+    figure = plot_stages(aggregated, out / "comparison.png", title=results_title(results, out))
+    lines = ["## Figures and videos", "", f"![stage-wise comparison]({figure.name})", ""]
+    printed = [f"comparison figure: {figure}"]
+    methods = _pair(list(aggregated))
+    for task in task_columns(aggregated):
+        first = {
+            m: _first_episode(Path(eval_dirs[(task, m)]), task)
+            for m in methods
+            if (task, m) in eval_dirs
+        }
+        for m, episode in first.items():
+            if episode is not None:
+                video = Path(eval_dirs[(task, m)]) / episode["video"]
+                lines.append(
+                    f"- {m}, {task}, seed {episode['seed']}: [{video.name}]"
+                    f"({os.path.relpath(video, out)})"
+                )
+                printed.append(f"rollout video ({m}, {task}): {video}")
+        found = [e for e in first.values() if e is not None]
+        if len(found) < 2 or len({e["seed"] for e in found}) != 1:
+            continue
+        panes = {
+            f"{m}: {stage_reached(task, {**e['stages'], 'success': e['success']})}": Path(
+                eval_dirs[(task, m)]
+            )
+            / e["video"]
+            for m, e in first.items()
+        }
+        video = side_by_side(panes, out / f"side_by_side_{task}.mp4")
+        seed = found[0]["seed"]
+        lines.append(
+            f"- side by side ({' | '.join(methods)}), {task}, held-out start seed {seed}:"
+            f" [{video.name}]({video.name})"
+        )
+        printed.append(f"side-by-side video ({task}, seed {seed}): {video}")
+    line = verdict(aggregated)
+    lines += ["", f"Verdict: {line}.", ""]
+    table = out / "table.md"
+    text = (table.read_text() + "\n" if table.exists() else "") + "\n".join(lines)
+    write_atomic(table, lambda tmp: tmp.write_text(text))
+    printed += [f"table: {table}", f"verdict: {line}"]
+    return "\n".join(printed)
