@@ -10,7 +10,10 @@
 3. evaluate it on ``episodes`` held-out starts (seeds from :data:`EVAL_SEED` on; the
    demonstrations use seeds from ``seed``) in the same scene distribution as the demos;
 4. write ``<out>/table.md`` (the paper's stage-wise table, the summary table with Wilson
-   intervals, parameters, peak memory, latency and SPARC) and ``<out>/table.json``.
+   intervals, parameters, peak memory, latency and SPARC) and ``<out>/table.json``; then
+   ``comparison.png`` and ``side_by_side_<task>.mp4`` next to them, linked from ``table.md``
+   (:func:`~recat_rl.evaluation.report.write_study_media`), and print where they are and the
+   verdict.
 
 Everything resumes: collection continues, a finished training run is reused, an unfinished one
 resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back.
@@ -38,7 +41,12 @@ import torch
 
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.evaluation.evaluate import evaluate
-from recat_rl.evaluation.report import combine_tasks, markdown_table, summary_table
+from recat_rl.evaluation.report import (
+    combine_tasks,
+    markdown_table,
+    summary_table,
+    write_study_media,
+)
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, write_json_atomic
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.imitation import ImitationConfig, PolicyConfig, load_policy, train
@@ -186,6 +194,7 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     }
     write_json_atomic(out / "table.json", result)
     print(table)
+    print(write_study_media(out, result, {(t, m): out / t / m / "eval" for t, m in cfg.runs()}))
     return result
 
 
