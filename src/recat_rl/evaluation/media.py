@@ -95,13 +95,14 @@ def plot_stages(
         for task, _, label in slots
     ]
     ax.set_xticks(x, labels, rotation=35, ha="right", fontsize=8)
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 100 + 12 * ((len(methods) + 2) // 3))  # head room for the legend
+    ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("% of rollouts (95% Wilson interval)")
     if len(columns) == 1:
         task = next(iter(columns))
         ax.set_xlabel(TASK_LABELS.get(task, task), fontsize=9)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", ncol=min(3, len(methods)))
     if title:
         ax.set_title("\n".join(textwrap.wrap(title, int(13 * fig.get_figwidth()))), fontsize=8)
     fig.tight_layout()
