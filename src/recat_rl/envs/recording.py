@@ -13,7 +13,8 @@ so an episode without a video moves no pixels. :func:`recat_rl.envs.make_env` bu
 Examples:
     >>> import gymnasium as gym
     >>> import recat_rl.envs
-    >>> env = RecordFrames(gym.make("recat_rl/PickPlace-v0", image_size=16), size=64)
+    >>> task = gym.make("recat_rl/PickPlace-v0", image_size=16, disable_env_checker=True)
+    >>> env = RecordFrames(task, size=64)
     >>> _, info = env.reset(seed=0, options={"record": True})
     >>> info[VIDEO_FRAME].shape, info[VIDEO_FRAME].dtype
     ((64, 64, 3), dtype('uint8'))
@@ -41,7 +42,16 @@ VIDEO_SIZES = (16, 1024)
 
 
 def check_video_size(size: Any) -> int:
-    """``size`` if it is an int in :data:`VIDEO_SIZES`, else a ``ValueError`` naming it."""
+    """``size`` if it is an int in :data:`VIDEO_SIZES`, else a ``ValueError`` naming it.
+
+    Examples:
+        >>> check_video_size(256)
+        256
+        >>> check_video_size(8)
+        Traceback (most recent call last):
+        ...
+        ValueError: video_size: expected an int in [16, 1024] px, got 8
+    """
     low, high = VIDEO_SIZES
     if isinstance(size, bool) or not isinstance(size, int) or not low <= size <= high:
         raise ValueError(f"video_size: expected an int in [{low}, {high}] px, got {size!r}")
@@ -74,7 +84,17 @@ class RecordFrames(gym.Wrapper):
 
 
 class FrameInfoReader(BaseInfoDictReader):
-    """Writes ``info["video_frame"]`` (an array or ``None``) as non-tensor data."""
+    """Writes ``info["video_frame"]`` (an array or ``None``) as non-tensor data.
+
+    Examples:
+        >>> from recat_rl.envs import make_env
+        >>> env = make_env("pick_place", image_size=16, render_images=False, video_size=32)
+        >>> env.reset(seed=0, options={"record": True})[VIDEO_FRAME].shape
+        (32, 32, 3)
+        >>> env.reset(seed=0)[VIDEO_FRAME] is None
+        True
+        >>> env.close()
+    """
 
     def __call__(self, info_dict: dict[str, Any], tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set_non_tensor(VIDEO_FRAME, info_dict[VIDEO_FRAME])

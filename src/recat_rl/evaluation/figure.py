@@ -15,7 +15,8 @@ Examples:
     >>> with open(results, "w") as f:
     ...     json.dump({"config": {"episodes": 10}, "success": {"recat": {"count": 0.7},
     ...                "no_memory": {"count": 0.1}}}, f)
-    >>> main([results, "--out", os.path.join(folder, "comparison.png")])
+    >>> main([results, "--out", os.path.join(folder, "comparison.png")])  # doctest: +ELLIPSIS
+    comparison figure: .../comparison.png
     0
     >>> os.path.getsize(os.path.join(folder, "comparison.png")) > 0
     True

@@ -47,6 +47,15 @@ def plot_stages(
     (:func:`~recat_rl.evaluation.metrics.wilson_interval`). The legend gives each method's
     pooled success with its interval; ``title`` (e.g. the run it came from) heads the figure.
     Returns the path.
+
+    Examples:
+        >>> import tempfile
+        >>> from recat_rl.evaluation.report import results_aggregated
+        >>> agg = results_aggregated({"config": {"episodes": 10},
+        ...                           "success": {"recat": {"count": 0.7}}})
+        >>> png = plot_stages(agg, Path(tempfile.mkdtemp()) / "stages.png", title="run x")
+        >>> png.name, png.stat().st_size > 1000
+        ('stages.png', True)
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -145,7 +154,16 @@ def write_video(frames: np.ndarray, path: str | os.PathLike, fps: float) -> Path
 
 def read_video(path: str | os.PathLike) -> tuple[np.ndarray, float]:
     """The frames of a video file as ``[T, H, W, 3]`` uint8 and its frame rate (``imageio``'s
-    ffmpeg reader)."""
+    ffmpeg reader).
+
+    Examples:
+        >>> import tempfile
+        >>> clip = write_video(np.zeros((3, 32, 48, 3), np.uint8), Path(tempfile.mkdtemp())
+        ...                    / "clip.mp4", fps=15)
+        >>> frames, fps = read_video(clip)
+        >>> frames.shape, fps
+        ((3, 32, 48, 3), 15.0)
+    """
     import imageio.v2 as imageio
 
     path = Path(path)
@@ -180,7 +198,12 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
 
 
 class Caption(NamedTuple):
-    """What the overlay of one frame says: ``top`` (wrapped to the width) and ``bottom`` lines."""
+    """What the overlay of one frame says: ``top`` (wrapped to the width) and ``bottom`` lines.
+
+    Examples:
+        >>> Caption("put the sponge back", ("step 3 (0.2 s)   stage: start",)).bottom[0][:6]
+        'step 3'
+    """
 
     top: str
     bottom: tuple[str, ...]
@@ -301,7 +324,18 @@ def annotate(frames: np.ndarray, captions: Sequence[Caption]) -> np.ndarray:
 
 def write_episode_video(result: EpisodeResult, path: str | os.PathLike, control_hz: float) -> Path:
     """The recorded episode ``result`` as an mp4 at the control rate, each frame annotated with
-    its :func:`frame_caption`; returns the path."""
+    its :func:`frame_caption`; returns the path.
+
+    Examples:
+        >>> import tempfile
+        >>> stages = {"grasped": False, "placed": False, "success": False}
+        >>> episode = EpisodeResult("pick_place", 0, 0, False, stages, 1, False, True,
+        ...     float("nan"), "put the blue cube on the green target", 0.0, "rss",
+        ...     frames=np.zeros((2, 64, 64, 3), np.uint8), frame_stages=[stages, stages])
+        >>> mp4 = write_episode_video(episode, Path(tempfile.mkdtemp()) / "e.mp4", 15.0)
+        >>> read_video(mp4)[0].shape
+        (2, 64, 64, 3)
+    """
     if result.frames is None or result.frame_stages is None:
         raise ValueError(f"result: episode {result.episode} of {result.task} was not recorded")
     captions = [
@@ -317,6 +351,14 @@ def side_by_side(videos: Mapping[str, str | os.PathLike], path: str | os.PathLik
 
     The panes must have the same height and frame rate; a shorter video holds its last frame
     until the longest ends (so each pane ends on its final outcome).
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> a = write_video(np.zeros((2, 64, 64, 3), np.uint8), folder / "a.mp4", fps=15)
+        >>> b = write_video(np.zeros((4, 64, 64, 3), np.uint8), folder / "b.mp4", fps=15)
+        >>> read_video(side_by_side({"A": a, "B": b}, folder / "ab.mp4"))[0].shape
+        (4, 78, 128, 3)
     """
     if len(videos) < 2:
         raise ValueError(f"videos: expected two or more {{title: path}}, got {len(videos)}")

@@ -392,7 +392,7 @@ def verdict(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str:
     """
     check_methods(aggregated_by_method)
     parts = []
-    for task in task_columns(aggregated_by_method):
+    for task in dict.fromkeys(t for a in aggregated_by_method.values() for t in a["tasks"]):
         blocks = {
             m: a["tasks"][task] for m, a in aggregated_by_method.items() if task in a["tasks"]
         }
@@ -500,6 +500,16 @@ def write_study_media(
     methods) from ``eval_dirs[(task, method)]`` (an ``evaluate`` folder), when both exist and
     start from the same seed (the same held-out start). Appends a section linking them and the
     rollout videos to ``<out_dir>/table.md``.
+
+    Examples:
+        >>> import tempfile
+        >>> out = Path(tempfile.mkdtemp())
+        >>> results = {"config": {"episodes": 10},
+        ...            "success": {"recat": {"count": 0.7}, "no_memory": {"count": 0.1}}}
+        >>> print(write_study_media(out, results, {}).splitlines()[-1])
+        verdict: success on count (plant): recat 70% [39.7, 89.2] vs no_memory 10% [1.8, 40.4] (10 rollouts each)
+        >>> sorted(p.name for p in out.iterdir())
+        ['comparison.png', 'table.md']
     """
     from recat_rl.evaluation.media import side_by_side, stage_reached
 
