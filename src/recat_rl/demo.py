@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 def bench(argv: list[str] | None = None) -> int:
     """``recat-rl bench demo``: the demo, recorded to ``benchmarks/results/demo.json``."""
     result = run_study(_cli(argv, "recat-rl bench demo"))
-    keep = {k: result[k] for k in ("config", "success", "wall_time")}
+    keep = {k: result[k] for k in ("config", "success", "wall_time", "aggregated")}
     keep["success_ci"] = {
         m: {t: b["success_ci"] for t, b in a["tasks"].items()}
         for m, a in result["aggregated"].items()
