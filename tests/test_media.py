@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 
 from recat_rl.envs import make_env
 from recat_rl.envs.camera import render_image
+from recat_rl.envs.recording import VIDEO_FRAME
 from recat_rl.envs.torchrl_env import base_task
 from recat_rl.evaluation.evaluate import evaluate
 from recat_rl.evaluation.expert import ExpertPolicy
@@ -35,9 +36,24 @@ STILL = TensorDictModule(lambda s: s.clone(), [("observation", "state")], ["acti
 POLICY_VIEW = {"image_size": 16, "render_images": False}
 
 
+class SeesFrames(TensorDictModuleBase):
+    """Holds the arm still; logs which rows' tensordicts carry a rendered video frame."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = [("observation", "state")], ["action"]
+        self.rendered: list[list[bool]] = []
+
+    def forward(self, td):
+        self.rendered.append([f is not None for f in td.get(VIDEO_FRAME).tolist()])
+        td["action"] = td["observation", "state"].clone()
+        return td
+
+
 def test_only_recorded_episodes_render_the_camera_at_the_requested_size():
+    policy = SeesFrames()
     results = run_episodes(
-        STILL,
+        policy,
         "count",
         episodes=3,
         num_envs=2,
@@ -58,6 +74,8 @@ def test_only_recorded_episodes_render_the_camera_at_the_requested_size():
         "success": False,
     }
     assert all(r.frames is None and r.frame_stages is None for r in others)
+    # row 0 renders episode 0 only (not episode 2 after it), row 1 (episode 1) never
+    assert policy.rendered == [[True, False]] * 4 + [[False, False]] * 4
     # the first frame is the render camera of that start (seed 0), rendered in the worker
     env = make_env("count", **POLICY_VIEW)
     env.reset(seed=0)
