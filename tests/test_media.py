@@ -193,7 +193,7 @@ def test_study_media_side_by_side_figure_and_links(tmp_path):
 
 def test_side_by_side_panes_and_bad_input(tmp_path):
     red = np.zeros((3, 32, 32, 3), np.uint8)
-    red[..., 0] = 200
+    red[..., 0] = np.array([60, 120, 200], np.uint8)[:, None, None]  # a red that brightens
     blue = np.zeros((5, 32, 32, 3), np.uint8)
     blue[..., 2] = 200
     a = write_video(red, tmp_path / "a.mp4", fps=15)
@@ -201,7 +201,8 @@ def test_side_by_side_panes_and_bad_input(tmp_path):
     frames, fps = read_video(side_by_side({"A": a, "B": b}, tmp_path / "ab.mp4"))
     assert fps == 15.0 and frames.shape[0] == 5 and frames.shape[2] == 64
     body = frames[:, -32:].astype(int)
-    assert (body[:, :, :32, 0] > 150).all() and (body[:, :, 32:, 2] > 150).all()
+    assert (body[0, :, :32, 0] < 90).all() and (body[:, :, 32:, 2] > 150).all()
+    assert (body[2:, :, :32, 0] > 170).all()  # the shorter pane holds its last frame
     with pytest.raises(ValueError, match="two or more"):
         side_by_side({"A": a}, tmp_path / "x.mp4")
     small = write_video(red[:, :16, :16], tmp_path / "small.mp4", fps=15)
