@@ -263,7 +263,8 @@ def run_episodes(
     ``env_options`` go to :func:`~recat_rl.envs.make_env` (``image_size``, ``render_images``,
     ``instruction``, ``control_hz`` ...); ``max_steps`` overrides the task's episode limit;
     ``video_size`` is the size (px) of the render camera of the ``record_video`` first episodes,
-    independent of the policy's ``image_size``. See the module docstring for the protocol and how each field is measured.
+    independent of the policy's ``image_size``. See the module docstring for the protocol and
+    how each field is measured.
     """
     _check_int("episodes", episodes, 1)
     _check_int("num_envs", num_envs, 1)
