@@ -57,7 +57,13 @@ from typing import Any
 import numpy as np
 from torch import nn
 
-from recat_rl.evaluation.media import plot_stages, write_atomic, write_video
+from recat_rl.evaluation.media import (
+    plot_stages,
+    side_by_side,
+    stage_reached,
+    write_atomic,
+    write_video,
+)
 from recat_rl.evaluation.metrics import latency_stats, wilson_interval
 from recat_rl.evaluation.rollout import EpisodeResult
 from recat_rl.evaluation.stages import TASK_LABELS, check_methods, stage_columns, task_columns
@@ -486,6 +492,13 @@ def _first_episode(eval_dir: Path, task: str) -> dict[str, Any] | None:
     return min(recorded, key=lambda e: e["episode"]) if recorded else None
 
 
+def _pane_title(method: str, task: str, episode: Mapping[str, Any]) -> str:
+    """``<method>: success`` or ``<method>: failed (reached: <stage>)`` of an episode entry."""
+    if episode["success"]:
+        return f"{method}: success"
+    return f"{method}: failed (reached: {stage_reached(task, {**episode['stages'], 'success': False})})"
+
+
 def write_study_media(
     out_dir: str | os.PathLike,
     results: Mapping[str, Any],
@@ -511,8 +524,6 @@ def write_study_media(
         >>> sorted(p.name for p in out.iterdir())
         ['comparison.png', 'table.md']
     """
-    from recat_rl.evaluation.media import side_by_side, stage_reached
-
     out = Path(out_dir)
     aggregated = results_aggregated(results)
     figure = plot_stages(aggregated, out / "comparison.png", title=results_title(results, out))
@@ -537,10 +548,7 @@ def write_study_media(
         if len(found) < 2 or len({e["seed"] for e in found}) != 1:
             continue
         panes = {
-            f"{m}: {stage_reached(task, {**e['stages'], 'success': e['success']})}": Path(
-                eval_dirs[(task, m)]
-            )
-            / e["video"]
+            _pane_title(m, task, e): Path(eval_dirs[(task, m)]) / e["video"]
             for m, e in first.items()
         }
         video = side_by_side(panes, out / f"side_by_side_{task}.mp4")
