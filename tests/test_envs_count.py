@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from recat_rl.envs.count import CountEnv
+from recat_rl.envs.count import SHORT_INSTRUCTION, TOOL_HALF, CountEnv
 from recat_rl.envs.probes import MemorylessPolicy, expert_trajectory, features, replay_actions
 
 THREE = "transfer three scoops of soil into the pot, then put the scoop down and plant the flower"
@@ -46,14 +46,54 @@ def test_scoop_durations_vary(env):
     assert len(durations) == 3 and len(set(durations.tolist())) > 1
 
 
-@pytest.mark.parametrize(("instruction", "scoops"), [(THREE, 3), (ONE, 1)])
-def test_wrong_number_of_scoops_fails(env, instruction, scoops):
-    """Replay the expert of another count in the two-scoop task (same seed, same layout)."""
-    wrong = expert_trajectory(env, 6, options={"instruction": instruction})
+def test_one_scoop_too_few_fails_after_the_last_stage(env):
+    """Replay the one-scoop expert in the two-scoop task (same seed, same layout)."""
+    wrong = expert_trajectory(env, 6, options={"instruction": ONE})
     infos = replay_actions(env, 6, wrong.actions)
     last = infos[-1]
-    assert last["scoops"] == scoops and last["flower_planted"] and last["tool_down"]
+    assert last["scoops"] == 1 and last["flower_planted"] and last["tool_down"]
     assert last["count_target"] == 2 and not last["success"]
+
+
+def test_a_scoop_beyond_the_count_ends_the_episode(env):
+    """Replaying the three-scoop expert in the two-scoop task stops at the third scoop."""
+    wrong = expert_trajectory(env, 6, options={"instruction": THREE})
+    infos = replay_actions(env, 6, wrong.actions)
+    assert [i["scoops"] for i in infos].index(3) == len(infos) - 1  # terminal at scoop 3
+    assert not infos[-1]["success"] and not infos[-1]["tool_down"]
+
+
+@pytest.mark.parametrize("hz", [15.0, 5.0])
+def test_the_short_task_ends_with_the_scoop_down_at_any_control_rate(hz):
+    """Without the flower (the CPU demo's task), at 15 and 5 Hz, with a jittered scene."""
+    env = CountEnv(
+        SHORT_INSTRUCTION, render_images=False, control_hz=hz, layout_seed=0, layout_jitter=0.03
+    )
+    traj = expert_trajectory(env, 3)
+    last = traj.infos[-1]
+    assert last["success"] and last["scoops"] == 2 and last["tool_down"]
+    assert not last["flower_planted"] and not last["plant_flower"] and env.flower is None
+    assert len(traj.actions) <= env.max_steps / 2  # the limit is about twice the expert's time
+    env.close()
+
+
+def test_a_dip_halfway_down_counts_and_a_hover_does_not(env):
+    """The scoop counts on a clear dip (the tip 10 cm over the bin, then 13 cm over the pot,
+    halfway down from the expert's hover; the expert goes to 4.5 cm and 9 cm)."""
+    env.reset(seed=0)
+    place = env.arm.commanded.copy()
+    for xy, z, scoops in [
+        (env.source_xy, 0.17, 0),  # hovering over the bin: no fill
+        (env.pot_xy, 0.13, 0),  # a dip into the pot before any fill
+        (env.source_xy, 0.10, 0),  # a dip into the bin fills...
+        (env.pot_xy, 0.20, 0),  # ...a hover over the pot does not count
+        (env.pot_xy, 0.13, 1),  # ...a dip into the pot does
+    ]:
+        target = env.arm.solve_ik(np.array([*xy, z + TOOL_HALF[2]]))
+        place[:7] = target
+        for _ in range(30):
+            _, _, terminated, _, info = env.step(place)
+        assert info["scoops"] == scoops and not terminated
 
 
 def test_same_observation_precedes_different_actions(seen):

@@ -2,17 +2,21 @@
 
 The study of :mod:`recat_rl.study` with two methods on one task:
 
-1. collect ``demos`` expert demonstrations of ``count`` (``recat-rl collect``);
+1. collect ``demos`` expert demonstrations of ``count`` (``recat-rl collect``), two scoops then
+   the scoop put down, at 5 Hz, each from its own scene (a nominal layout with up to 3 cm of
+   jitter per object and on the arm's start, drawn from the episode's seed);
 2. train the ReCAT policy and the same policy without memory (``recat-rl train``);
-3. evaluate both on held-out starts (``recat-rl eval``: seeds from 10_000 on, the demos use
-   0 ..), and print the paper-style stage-wise comparison.
+3. evaluate both on ``episodes`` held-out starts (``recat-rl eval``: reset seeds from 10_000
+   on; the demonstrations use seeds from 0, so no rollout starts where a demonstration did),
+   and print the paper-style stage-wise comparison.
 
 Everything lands under ``--out`` (default ``runs/demo``): ``count/demos/``, ``count/recat/``
 and ``count/no_memory/`` (runs with checkpoints and ``eval/``), ``table.md`` and
-``table.json`` (success rates, stage counts and the wall time of every stage). Rerunning
-continues where it stopped.
+``table.json`` (success rates, stage counts, seeds and the wall time of every stage).
+Rerunning continues where it stopped.
 
-``recat-rl bench demo`` runs the same and also writes ``benchmarks/results/demo.json``.
+``recat-rl bench demo`` runs the same and also writes ``benchmarks/results/demo.json``
+(:func:`bench`).
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ DEMO = StudyConfig(
     methods=("recat", "no_memory"),
     demos=40,
     steps=600,
-    episodes=10,
+    episodes=20,
 )
 
 
@@ -50,14 +54,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def bench(argv: list[str] | None = None) -> int:
-    """``recat-rl bench demo``: the demo, recorded to ``benchmarks/results/demo.json``."""
+    """``recat-rl bench demo``: the demo, recorded to ``benchmarks/results/demo.json``: the
+    config, the demonstration and evaluation seeds, per method the rollouts, successes and
+    success rate with its Wilson interval, the stage table (the share of rollouts per stage,
+    e.g. 1 / 2 / 3+ scoops), the peak memory, and the wall time of every stage and in total."""
     result = run_study(_cli(argv, "recat-rl bench demo"))
-    keep = {k: result[k] for k in ("config", "success", "wall_time")}
-    keep["success_ci"] = {
-        m: {t: b["success_ci"] for t, b in a["tasks"].items()}
-        for m, a in result["aggregated"].items()
-    }
+    methods = {}
+    for method, agg in result["aggregated"].items():
+        methods[method] = {
+            task: {
+                k: block[k]
+                for k in ("episodes", "successes", "success_rate", "success_ci", "stages")
+            }
+            for task, block in agg["tasks"].items()
+        }
+        methods[method]["peak_memory"] = agg["peak_memory"]
+    keep = {k: result[k] for k in ("config", "seeds", "success", "wall_time")}
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / "demo.json", keep)
+    write_json_atomic(path / "demo.json", {**keep, "methods": methods})
     return 0

@@ -7,23 +7,33 @@
    baselines and ablations as :class:`~recat_rl.training.imitation.PolicyConfig` overrides),
    train one policy per task with the same recipe and seed (``<out>/<task>/<method>``; the
    paper trains one policy per task and configuration);
-3. evaluate it on ``episodes`` held-out starts (seeds from :data:`EVAL_SEED` on; the
-   demonstrations use seeds from ``seed``) in the same scene distribution as the demos;
+3. evaluate it on ``episodes`` held-out starts (reset seeds ``EVAL_SEED + i``, see
+   :data:`EVAL_SEED`; the demonstrations use seeds from ``seed`` on, far below) in the same
+   scene distribution as the demos; :func:`study_seeds` lists both;
 4. write ``<out>/table.md`` (the paper's stage-wise table, the summary table with Wilson
    intervals, parameters, peak memory, latency and SPARC) and ``<out>/table.json``.
 
 Everything resumes: collection continues, a finished training run is reused, an unfinished one
 resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back.
 
-``layout_seed`` (default 0) fixes each task's scene but for its memory cue (see
-:class:`~recat_rl.envs.base.PandaTaskEnv`), so that a small CPU budget is spent on what the
-comparison is about: what the policy must remember, not visual generalisation over layouts.
-``layout_seed=None`` randomises the whole scene, the paper's protocol.
+``layout_seed`` (default 0) gives each task a nominal scene and ``layout_jitter`` (default
+3 cm) a narrow distribution around it (see :class:`~recat_rl.envs.base.PandaTaskEnv`): every
+reset seed moves each object and the arm's start by up to 3 cm, and the memory cue stays fully
+random, so that every evaluation rollout starts from a state no demonstration started from and
+a small CPU budget is still spent on what the comparison is about (what the policy must
+remember, not visual generalisation over whole tables). ``layout_seed=None`` randomises the
+whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
+15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
+the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`) are the CPU demo's shorter
+episodes; ``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its
+window keeps its length in seconds.
 
 Examples:
     >>> cfg = StudyConfig(tasks=("count",), methods=("recat", "no_memory"))
     >>> cfg.runs()
     [('count', 'recat'), ('count', 'no_memory')]
+    >>> cfg.env_options("count")["control_hz"], cfg.policy_config("short_history").history_stride
+    (5.0, 3)
 """
 
 from __future__ import annotations
@@ -37,6 +47,8 @@ from typing import Any
 import torch
 
 from recat_rl.data.collect import CollectConfig, collect
+from recat_rl.data.episodes import read_manifest
+from recat_rl.envs.count import SHORT_INSTRUCTION
 from recat_rl.evaluation.evaluate import evaluate
 from recat_rl.evaluation.report import combine_tasks, markdown_table, summary_table
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, write_json_atomic
@@ -45,6 +57,9 @@ from recat_rl.training.imitation import ImitationConfig, PolicyConfig, load_poli
 from recat_rl.training.methods import method_config
 
 EVAL_SEED = 10_000
+"""reset seed of evaluation rollout 0 (rollout i uses ``EVAL_SEED + i``)"""
+REFERENCE_HZ = 15.0
+"""the control rate at which the methods' step counts (``history_stride``) are given"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +75,15 @@ class StudyConfig:
     demos: int = 40
     """expert demonstrations per task"""
     layout_seed: int | None = 0
-    """fixed scene but for the memory cue (None: fully random scenes, the paper's protocol)"""
+    """nominal scene (None: fully random scenes, the paper's protocol)"""
+    layout_jitter: float = 0.03
+    """with layout_seed: per-seed jitter (m) of every object but the memory cue and of the arm start"""
+    control_hz: float = 5.0
+    """control rate of collection and evaluation (Hz, a divisor of 240)"""
+    instructions: dict[str, str] = dataclasses.field(
+        default_factory=lambda: {"count": SHORT_INSTRUCTION}
+    )
+    """instruction per task (a task not named gets its default)"""
     preset: str = "tiny"
     """policy size: tiny (CPU), small or paper"""
     image_size: int = 32
@@ -87,16 +110,53 @@ class StudyConfig:
         return [(task, method) for task in self.tasks for method in self.methods]
 
     def policy_config(self, method: str) -> PolicyConfig:
+        """The method's policy; a short history keeps its window in seconds at ``control_hz``."""
         base = PolicyConfig(
             preset=self.preset, image_size=self.image_size, decoder_steps=self.decoder_steps
         )
-        return method_config(method, base)
+        cfg = method_config(method, base)
+        stride = max(1, round(cfg.history_stride * self.control_hz / REFERENCE_HZ))
+        return dataclasses.replace(cfg, history_stride=stride)
 
-    def env_options(self) -> dict[str, Any]:
-        options: dict[str, Any] = {"image_size": self.image_size}
+    def env_options(self, task: str) -> dict[str, Any]:
+        """The options of ``task``'s envs, the same in collection and evaluation."""
+        options: dict[str, Any] = {"image_size": self.image_size, "control_hz": self.control_hz}
         if self.layout_seed is not None:
             options["layout_seed"] = self.layout_seed
+            options["layout_jitter"] = self.layout_jitter
+        if task in self.instructions:
+            options["instruction"] = self.instructions[task]
         return options
+
+
+def study_seeds(cfg: StudyConfig, task: str) -> dict[str, list[int]]:
+    """The reset seeds of ``task``'s demonstrations (``seed + attempt`` of each recorded
+    episode, read from its manifest) and of its evaluation rollouts (``EVAL_SEED + i``)."""
+    manifest = read_manifest(Path(cfg.out) / task / "demos")
+    if manifest is None:
+        raise FileNotFoundError(f"{cfg.out}/{task}/demos: no demonstrations collected")
+    demos = sorted(cfg.seed + e["attempt"] for e in manifest["episodes"])
+    return {"demonstration": demos, "evaluation": [EVAL_SEED + i for i in range(cfg.episodes)]}
+
+
+def collect_demos(cfg: StudyConfig, task: str) -> Path:
+    """Collect (or complete) ``task``'s demonstrations of the study; returns their folder."""
+    data = Path(cfg.out) / task / "demos"
+    options = cfg.env_options(task)
+    collect(
+        CollectConfig(
+            task=task,
+            episodes=cfg.demos,
+            out=str(data),
+            seed=cfg.seed,
+            image_size=cfg.image_size,
+            instruction=options.get("instruction"),
+            layout_seed=cfg.layout_seed,
+            layout_jitter=options.get("layout_jitter", 0.0),
+            control_hz=cfg.control_hz,
+        )
+    )
+    return data
 
 
 def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
@@ -138,7 +198,7 @@ def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, 
         out_dir=run / "eval",
         videos=cfg.videos,
         name=method,
-        env_options=cfg.env_options(),
+        env_options=cfg.env_options(task),
         max_steps=cfg.max_steps,
     )
 
@@ -148,22 +208,20 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     for method in cfg.methods:
         cfg.policy_config(method)  # fail on an unknown method before any work
     out = Path(cfg.out)
+    start = time.perf_counter()
     times: dict[str, float] = {}
     per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.methods}
     for task in cfg.tasks:
-        data = out / task / "demos"
         t0 = time.perf_counter()
-        collect(
-            CollectConfig(
-                task=task,
-                episodes=cfg.demos,
-                out=str(data),
-                seed=cfg.seed,
-                image_size=cfg.image_size,
-                layout_seed=cfg.layout_seed,
-            )
-        )
+        data = collect_demos(cfg, task)
         times[f"{task}/collect_s"] = time.perf_counter() - t0
+        seeds = study_seeds(cfg, task)
+        if set(seeds["demonstration"]) & set(seeds["evaluation"]):
+            raise ValueError(
+                f"seed: the demonstrations of {task} use reset seeds from {cfg.seed} on, which "
+                f"overlap the evaluation seeds {EVAL_SEED} .. {EVAL_SEED + cfg.episodes - 1}; "
+                "use a seed that keeps them apart"
+            )
         for method in cfg.methods:
             run = out / task / method
             t0 = time.perf_counter()
@@ -172,15 +230,16 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
             t0 = time.perf_counter()
             per_method[method].append(_evaluate(cfg, task, run, method))
             times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
-    times["total_s"] = sum(times.values())
     aggregated = {m: combine_tasks(blocks) for m, blocks in per_method.items()}
     table = markdown_table(aggregated) + "\n\n" + summary_table(aggregated) + "\n"
     (out / "table.md").write_text(table)
+    times["total_s"] = time.perf_counter() - start  # the stages, the tables and the rest
     result = {
         "config": dataclasses.asdict(cfg),
         "success": {
             m: {t: b["success_rate"] for t, b in a["tasks"].items()} for m, a in aggregated.items()
         },
+        "seeds": {task: study_seeds(cfg, task) for task in cfg.tasks},
         "wall_time": times,
         "aggregated": aggregated,
     }
@@ -217,6 +276,8 @@ PROFILES: dict[str, StudyConfig] = {
         methods=BASELINES,
         demos=50,
         layout_seed=None,
+        control_hz=15.0,
+        instructions={},
         preset="small",
         image_size=64,
         steps=20_000,

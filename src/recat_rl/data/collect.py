@@ -68,6 +68,10 @@ class CollectConfig:
     """render the cameras (False: zero images, fast)"""
     layout_seed: int | None = None
     """fix the scene (the same object positions in every episode, the task's cue aside)"""
+    layout_jitter: float = 0.0
+    """with layout_seed: move objects and the arm's start by up to this many metres (per seed)"""
+    control_hz: float = 15.0
+    """control rate (Hz; a divisor of 240)"""
     keep_failures: bool = False
     """also store episodes in which the expert failed"""
     progress: bool = True
@@ -86,6 +90,10 @@ class ExpertPolicy:
 
 def _env_options(config: CollectConfig) -> dict:
     options = {"image_size": config.image_size, "render_images": config.render_images}
+    if config.control_hz != 15.0:
+        options["control_hz"] = config.control_hz
+    if config.layout_jitter:
+        options["layout_jitter"] = config.layout_jitter
     if config.instruction is not None:
         options["instruction"] = config.instruction
     if config.layout_seed is not None:

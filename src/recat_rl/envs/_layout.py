@@ -1,4 +1,4 @@
-"""Random, non-overlapping table positions with per-object overrides.
+"""Random, non-overlapping table positions with per-object overrides, and their jitter.
 
 Examples:
     >>> import numpy as np
@@ -6,6 +6,9 @@ Examples:
     >>> xy = sample_layout(rng, {"a": 0.0, "b": 0.2}, {"b": (0.5, 0.1)})
     >>> xy["b"].tolist()
     [0.5, 0.1]
+    >>> moved = jitter_layout(rng, xy, {"a": 0.0, "b": 0.2}, 0.03, keep=("b",))
+    >>> bool(np.abs(moved["a"] - xy["a"]).max() <= 0.03), moved["b"].tolist()
+    (True, [0.5, 0.1])
 """
 
 from __future__ import annotations
@@ -42,3 +45,29 @@ def sample_layout(
         else:
             raise RuntimeError(f"sample_layout: no room for {name!r}")
     return out
+
+
+def jitter_layout(
+    rng: np.random.Generator,
+    scene: dict[str, np.ndarray],
+    spacing: dict[str, float],
+    jitter: float,
+    keep: tuple[str, ...] = (),
+) -> dict[str, np.ndarray]:
+    """``scene`` with every position but those in ``keep`` moved by an offset drawn uniformly
+    from ``[-jitter, jitter]^2``; the offsets are redrawn until every name is again at least its
+    ``spacing`` from the earlier ones (in the order of ``spacing``)."""
+    if not (isinstance(jitter, float | int) and 0.0 <= jitter <= 0.1):
+        raise ValueError(f"jitter: expected a distance in [0, 0.1] m, got {jitter!r}")
+    names = list(spacing)
+    for _ in range(1000):
+        out = {
+            k: scene[k] if k in keep else scene[k] + rng.uniform(-jitter, jitter, 2) for k in names
+        }
+        if all(
+            np.linalg.norm(out[k] - out[q]) >= spacing[k]
+            for i, k in enumerate(names)
+            for q in names[:i]
+        ):
+            return out
+    raise RuntimeError(f"jitter_layout: no jitter of {jitter} m keeps the spacing {spacing}")

@@ -19,9 +19,14 @@ and updates its stage fields after each control step. The base class fixes the i
 With ``render_images=False`` the images are all zeros (same spaces), for fast state-only runs.
 ``reset(options={"instruction": ...})`` switches the instruction for one episode; other option
 keys are task layout overrides (documented per task) for constructed test cases.
-``layout_seed`` fixes the scene: the same object positions at every reset, except the task's
-memory cue (:attr:`PandaTaskEnv.cue_positions`, e.g. the sponge's start), for demonstrations
-where what varies is only what the policy must remember (and the expert's timing).
+``layout_seed`` fixes the nominal scene: the same object positions at every reset, except the
+task's memory cue (:attr:`PandaTaskEnv.cue_positions`, e.g. the sponge's start), which stays
+random. ``layout_jitter`` (m, default 0) makes it a narrow distribution drawn from the reset
+seed: every non-cue object of the nominal scene moves by up to ``layout_jitter`` along x and y,
+and the arm starts with its grasp point moved by up to ``layout_jitter`` along x, y and z from
+home (:meth:`PandaTaskEnv.start_posture`); so every reset seed gives its own start state.
+Tasks give their durations in seconds and convert them with :meth:`PandaTaskEnv.steps`, so that
+``control_hz`` changes how many (and how long) actions an episode has, not its duration.
 
 Examples:
     >>> from recat_rl.envs.pick_place import PickPlaceEnv
@@ -45,7 +50,7 @@ import numpy as np
 import pybullet as p
 
 from recat_rl.envs._assets import add_box
-from recat_rl.envs._layout import XY_HIGH, XY_LOW, sample_layout
+from recat_rl.envs._layout import XY_HIGH, XY_LOW, jitter_layout, sample_layout
 from recat_rl.envs.camera import CAMERAS, side_image, wrist_image
 from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW, HOME, MAX_WIDTH, Panda
 
@@ -70,6 +75,7 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         max_steps: int | None = None,
         render_mode: str | None = None,
         layout_seed: int | None = None,
+        layout_jitter: float = 0.0,
     ) -> None:
         if not isinstance(image_size, int) or not 16 <= image_size <= 512:
             raise ValueError(f"image_size: expected an int in [16, 512], got {image_size!r}")
@@ -87,6 +93,10 @@ class PandaTaskEnv(gym.Env, abc.ABC):
                 f"layout_seed: expected a non-negative int or None, got {layout_seed!r}"
             )
         self.layout_seed = layout_seed
+        if not isinstance(layout_jitter, float | int) or not 0.0 <= layout_jitter <= 0.1:
+            raise ValueError(f"layout_jitter: expected metres in [0, 0.1], got {layout_jitter!r}")
+        self.layout_jitter = float(layout_jitter)
+        self.home = HOME
         self.render_mode = render_mode
         self.default_instruction = instruction or self.make_instruction()
         self.parse_instruction(self.default_instruction)  # fail early on a bad instruction
@@ -147,6 +157,10 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         """Steps before truncation: the ``max_steps`` argument, else the task's limit."""
         return self.step_limit() if self._max_steps is None else self._max_steps
 
+    def steps(self, seconds: float) -> int:
+        """The number of control steps (at least 1) closest to ``seconds``."""
+        return max(1, round(seconds * self.control_hz))
+
     @property
     def time_s(self) -> float:
         """Seconds since the episode start."""
@@ -164,18 +178,31 @@ class PandaTaskEnv(gym.Env, abc.ABC):
     ) -> dict[str, np.ndarray]:
         """Object positions for :meth:`build_scene` (see :func:`~recat_rl.envs._layout.sample_layout`).
 
-        With ``layout_seed`` the scene is the same at every reset: the positions are drawn from a
-        generator seeded with ``layout_seed``, except the task's :attr:`cue_positions` (what the
-        policy must remember, e.g. the sponge's start), which stay random, drawn last and kept
-        at the largest spacing from the fixed ones.
+        With ``layout_seed`` the nominal scene is the same at every reset: the positions are
+        drawn from a generator seeded with ``layout_seed``, then moved by up to
+        ``layout_jitter`` (:func:`~recat_rl.envs._layout.jitter_layout`, from the reset seed;
+        ``given`` positions stay), except the task's :attr:`cue_positions` (what the policy must
+        remember, e.g. the sponge's start), which stay random, drawn last and kept at the
+        largest spacing from the fixed ones.
         """
         if self.layout_seed is None:
             return sample_layout(self.np_random, spacing, given, low, high)
         fixed = {k: d for k, d in spacing.items() if k not in self.cue_positions}
         scene = sample_layout(np.random.default_rng(self.layout_seed), fixed, given, low, high)
+        if self.layout_jitter > 0:
+            scene = jitter_layout(self.np_random, scene, fixed, self.layout_jitter, tuple(given))
         widest = max(spacing.values())
         cues = {k: widest for k in spacing if k in self.cue_positions}
         return sample_layout(self.np_random, {**fixed, **cues}, {**scene, **given}, low, high)
+
+    def start_posture(self) -> np.ndarray:
+        """The arm's joints at reset: :data:`~recat_rl.envs.robot.HOME`, or with
+        ``layout_jitter`` the pointing-down posture whose grasp point is home's moved by an
+        offset drawn uniformly from ``[-layout_jitter, layout_jitter]^3`` (reset seed)."""
+        if self.layout_jitter == 0:
+            return HOME
+        offset = self.np_random.uniform(-self.layout_jitter, self.layout_jitter, 3)
+        return self.arm.solve_ik(self.arm.grasp_point() + offset)
 
     def box(self, half, pos, rgba, mass=0.0) -> int:
         return add_box(self.client, half, pos, rgba, mass)
@@ -195,7 +222,8 @@ class PandaTaskEnv(gym.Env, abc.ABC):
         # texture would z-fight with the table in the images)
         add_box(c, (0.6, 0.7, 0.005), (0.45, 0.0, -0.005), (0.55, 0.45, 0.35, 1.0))
         self.arm = Panda(c)
-        self.arm.reset(HOME, MAX_WIDTH)
+        self.home = self.start_posture()
+        self.arm.reset(self.home, MAX_WIDTH)
         self.t = 0
         self.build_scene(options)
         if options:

@@ -1,28 +1,42 @@
 """Counting (the paper's *plant* task): exactly N scoops from a source bin to a pot.
 
 The episode starts with a scoop (an orange stick) in the gripper. A scoop is counted when the
-scoop's tip first dips into the brown source bin (tip below 6 cm over the bin) and then into the
-green pot (tip below 11 cm over the pot's disc). Nothing in the scene changes when a scoop
-is made, so the view after scoop 1 and scoop N is the same: only memory tells whether to scoop
-again. After N scoops the scoop is put down on the grey rest pad and the pink flower is placed
-into the pot (released at most 2 cm above its top, inside its rim). The episode terminates when the flower is planted;
-success needs exactly N scoops and the scoop resting on the pad.
+scoop's tip first dips into the brown source bin and then into the green pot: a dip is the tip
+at least halfway down from the expert's hover to its lowest point (tip below
+:data:`FILL_DEPTH` = 12 cm over the table within 8 cm of the bin's centre, then below
+:data:`DUMP_DEPTH` = 15 cm within 8 cm of the pot's axis; the expert goes to 4.5 cm and 9 cm
+and hovers at 21 cm), so that a policy that makes the motion is counted and only the count
+decides success. Nothing in the scene changes when a scoop is made, so the view after scoop 1
+and scoop N is the same: only memory tells whether to scoop again. After N scoops the scoop is
+put down on the grey rest pad; if the instruction says so ("... and plant the flower", the
+default, the paper's task) the pink flower is then placed into the pot (released at most 2 cm
+above its top, inside its rim). Without the flower (e.g. ``"transfer two scoops of soil into
+the pot, then put the scoop down"``: a shorter episode, the same memory demand) there is no
+flower in the scene. The episode terminates when the last stage is done (flower planted, or the
+scoop put down) or at a scoop beyond N (an irrecoverable mistake); success needs exactly N
+scoops, the scoop resting on the pad and, if instructed, the flower planted.
 
 Instruction: ``"transfer two scoops of soil into the pot, then put the scoop down and plant the
 flower"``; counts 1 to 5 ("one" ... "five" or digits) are supported. Default episode limit:
-``200 + 160 * N`` steps at 15 Hz (about twice the expert's mean duration, 130 + 78 N steps).
+``(200 + 160 * N) / 15`` s with the flower, ``(100 + 160 * N) / 15`` s without (about twice the
+expert's mean duration), i.e. ``200 + 160 * N`` steps at 15 Hz.
 
 Stage fields (``info``): ``scoops`` (completed scoops), ``tool_down`` (scoop released on the
-pad), ``flower_planted``, ``count_target`` (N), and ``success``.
+pad), ``flower_planted`` (always False without the flower), ``count_target`` (N),
+``plant_flower`` (whether the instruction has the flower stage), and ``success``.
 
 Layout options for ``reset(options=...)``: ``source_xy``, ``pot_xy``, ``pad_xy``, ``flower_xy``
-(each a pair of floats; the rest is random).
+(each a pair of floats; the rest is random; ``flower_xy`` only with the flower).
 
 Examples:
     >>> env = CountEnv(image_size=32, render_images=False)
     >>> obs, info = env.reset(seed=0)
-    >>> info["scoops"], info["count_target"], info["success"]
-    (0, 2, False)
+    >>> info["scoops"], info["count_target"], info["success"], env.max_steps
+    (0, 2, False, 520)
+    >>> env = CountEnv(SHORT_INSTRUCTION, image_size=32, render_images=False, control_hz=5)
+    >>> _ = env.reset(seed=0)
+    >>> env.plant_flower, env.max_steps
+    (False, 140)
     >>> env.close()
 """
 
@@ -36,7 +50,6 @@ import pybullet as p
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.instructions import number_word, parse_number
-from recat_rl.envs.robot import HOME
 
 SUPPORTED_COUNTS = range(1, 6)
 XY_LOW, XY_HIGH = (0.35, -0.35), (0.65, 0.35)
@@ -46,8 +59,13 @@ POT_RADIUS, POT_HEIGHT = 0.05, 0.06
 PAD_HALF = 0.05
 TOOL_HALF = (0.02, 0.02, 0.04)
 FLOWER_HALF = (0.015, 0.015, 0.03)
-FILL_DEPTH = 0.06  # tip height over the table that counts as inside the source bin
-DUMP_DEPTH = 0.11  # tip height over the table that counts as inside the pot
+FILL_DEPTH = 0.12  # tip height over the table that counts as a dip into the source bin
+FILL_MARGIN = 0.02  # beyond the bin's half width (xy, max-norm), for the dip
+DUMP_DEPTH = 0.15  # tip height over the table that counts as a dip into the pot
+DUMP_MARGIN = 0.03  # beyond the pot's radius, for the dip
+PAD_MARGIN = 0.03  # beyond the pad's half width, for the scoop put down
+SHORT_INSTRUCTION = "transfer two scoops of soil into the pot, then put the scoop down"
+"""the two-scoop task without the flower (the CPU demo's)"""
 
 
 class CountEnv(PandaTaskEnv):
@@ -59,27 +77,30 @@ class CountEnv(PandaTaskEnv):
         "tool_down": bool,
         "flower_planted": bool,
         "count_target": int,
+        "plant_flower": bool,
     }
 
-    def make_instruction(self, count: int = 2) -> str:
+    def make_instruction(self, count: int = 2, flower: bool = True) -> str:
         scoops = "scoop" if count == 1 else "scoops"
-        return (
-            f"transfer {number_word(count)} {scoops} of soil into the pot, "
-            "then put the scoop down and plant the flower"
+        return f"transfer {number_word(count)} {scoops} of soil into the pot, " + (
+            "then put the scoop down and plant the flower" if flower else "then put the scoop down"
         )
 
     def parse_instruction(self, instruction: str) -> None:
         self.count_target = parse_number(instruction, "scoop", SUPPORTED_COUNTS)
+        self.plant_flower = "flower" in instruction.lower()
 
     def step_limit(self) -> int:
-        return 200 + 160 * self.count_target
+        return self.steps(((200 if self.plant_flower else 100) + 160 * self.count_target) / 15)
 
     def build_scene(self, options: dict[str, Any]) -> None:
-        spacing = {"source_xy": 0.0, "pot_xy": 0.17, "pad_xy": 0.15, "flower_xy": 0.12}
+        spacing = {"source_xy": 0.0, "pot_xy": 0.17, "pad_xy": 0.15}
+        if self.plant_flower:
+            spacing["flower_xy"] = 0.12
         given = {k: options.pop(k) for k in list(options) if k in spacing}
         xy = self.sample_layout(spacing, given, XY_LOW, XY_HIGH)
         self.source_xy, self.pot_xy = xy["source_xy"], xy["pot_xy"]
-        self.pad_xy, self.flower_xy = xy["pad_xy"], xy["flower_xy"]
+        self.pad_xy, self.flower_xy = xy["pad_xy"], xy.get("flower_xy")
         self.box(
             (SOURCE_HALF, SOURCE_HALF, SOURCE_TOP / 2),
             (*self.source_xy, SOURCE_TOP / 2),
@@ -93,15 +114,17 @@ class CountEnv(PandaTaskEnv):
             (0.1, 0.55, 0.2, 1.0),
         )
         self.box((PAD_HALF, PAD_HALF, 0.004), (*self.pad_xy, 0.004), (0.5, 0.5, 0.5, 1.0))
-        self.flower = self.box(
-            FLOWER_HALF, (*self.flower_xy, FLOWER_HALF[2]), (0.95, 0.4, 0.7, 1.0), mass=0.05
-        )
-        self.arm.reset(HOME, 0.02)
+        self.flower = None
+        if self.plant_flower:
+            self.flower = self.box(
+                FLOWER_HALF, (*self.flower_xy, FLOWER_HALF[2]), (0.95, 0.4, 0.7, 1.0), mass=0.05
+            )
+            self.arm.make_graspable(self.flower, grasp_width=0.04)
+        self.arm.reset(self.home, 0.02)
         self.tool = self.box(
             TOOL_HALF, tuple(self.arm.grasp_point()), (0.95, 0.55, 0.1, 1.0), mass=0.1
         )
         self.arm.make_graspable(self.tool, grasp_width=0.04)
-        self.arm.make_graspable(self.flower, grasp_width=0.04)
         self.arm.attach(self.tool)
         self.scoops = 0
         self.filled = False
@@ -117,28 +140,33 @@ class CountEnv(PandaTaskEnv):
         held = self.arm.held
         if held == self.tool:
             tip = self.tool_tip()
-            if np.abs(tip[:2] - self.source_xy).max() < SOURCE_HALF and tip[2] < FILL_DEPTH:
+            if (
+                np.abs(tip[:2] - self.source_xy).max() < SOURCE_HALF + FILL_MARGIN
+                and tip[2] < FILL_DEPTH
+            ):
                 self.filled = True
             elif (
                 self.filled
-                and np.linalg.norm(tip[:2] - self.pot_xy) < POT_RADIUS + 0.01
+                and np.linalg.norm(tip[:2] - self.pot_xy) < POT_RADIUS + DUMP_MARGIN
                 and tip[2] < DUMP_DEPTH
             ):
                 self.scoops += 1
                 self.filled = False
         tool = self.position(self.tool)
-        self.tool_down = (
+        self.tool_down = bool(
             held != self.tool
-            and np.abs(tool[:2] - self.pad_xy).max() < PAD_HALF + 0.02
+            and np.abs(tool[:2] - self.pad_xy).max() < PAD_HALF + PAD_MARGIN
             and tool[2] < 0.1
         )
-        flower = self.position(self.flower)
-        self.flower_planted = bool(
-            held != self.flower
-            and np.linalg.norm(flower[:2] - self.pot_xy) < POT_RADIUS
-            and POT_HEIGHT < flower[2] < POT_HEIGHT + FLOWER_HALF[2] + 0.02
-        )
-        return self.flower_planted
+        if self.flower is not None:
+            flower = self.position(self.flower)
+            self.flower_planted = bool(
+                held != self.flower
+                and np.linalg.norm(flower[:2] - self.pot_xy) < POT_RADIUS
+                and POT_HEIGHT < flower[2] < POT_HEIGHT + FLOWER_HALF[2] + 0.02
+            )
+        done = self.flower_planted if self.plant_flower else self.tool_down
+        return done or self.scoops > self.count_target
 
     def stage(self) -> dict[str, Any]:
         return {
@@ -146,8 +174,10 @@ class CountEnv(PandaTaskEnv):
             "tool_down": self.tool_down,
             "flower_planted": self.flower_planted,
             "count_target": self.count_target,
+            "plant_flower": self.plant_flower,
         }
 
     @property
     def success(self) -> bool:
-        return bool(self.flower_planted and self.tool_down and self.scoops == self.count_target)
+        planted = self.flower_planted or not self.plant_flower
+        return bool(planted and self.tool_down and self.scoops == self.count_target)

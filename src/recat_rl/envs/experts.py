@@ -13,7 +13,9 @@ between the previous and the next waypoint (joints and width), holding the last 
 Durations vary from episode to episode (and from one repetition of a motion to the next, like
 the paper's scoop durations): every segment is scaled by a factor drawn from
 ``clip(N(1, 0.15), 0.7, 1.4)`` and every repeated cycle by a second factor
-``clip(N(1, 0.15), 0.7, 1.4)``.
+``clip(N(1, 0.15), 0.7, 1.4)``. Plans give their durations in steps at :data:`PLAN_HZ`; at
+another control rate they are rescaled (``round(steps * control_hz / PLAN_HZ)``, at least 1), so
+the motions take the same time in fewer, longer actions.
 
 Examples:
     >>> from recat_rl.envs.count import CountEnv
@@ -37,6 +39,7 @@ from recat_rl.envs.robot import MAX_WIDTH
 
 HOVER = 0.25  # grasp-point height for moves between objects
 OPEN, CLOSED = MAX_WIDTH, 0.0
+PLAN_HZ = 15.0  # the control rate of the plans' step counts
 
 
 @dataclass(frozen=True)
@@ -54,10 +57,14 @@ class Waypoint:
 
 
 class Planner:
-    """Builds waypoint lists with randomized durations."""
+    """Builds waypoint lists with randomized durations (``steps`` at :data:`PLAN_HZ`, scaled by
+    ``rate = control_hz / PLAN_HZ``)."""
 
-    def __init__(self, rng: np.random.Generator) -> None:
+    def __init__(self, rng: np.random.Generator, rate: float = 1.0) -> None:
+        if not rate > 0:
+            raise ValueError(f"rate: expected control_hz / PLAN_HZ > 0, got {rate!r}")
         self.rng = rng
+        self.rate = float(rate)
         self.cycle = 1.0
         self.points: list[Waypoint] = []
 
@@ -74,7 +81,7 @@ class Planner:
         A waypoint equal to the last one is skipped: standing still is only ever explicit
         (:meth:`hold`), so that the expert never idles where a memoryless policy would stall.
         """
-        n = max(1, round(steps * self.factor() * self.cycle))
+        n = max(1, round(steps * self.rate * self.factor() * self.cycle))
         point = Waypoint((float(x), float(y), float(z)), float(width), n, label)
         last = self.points[-1] if self.points else None
         if last is not None and (last.xyz, last.width) == (point.xyz, point.width):
@@ -164,6 +171,6 @@ def make_expert(env, seed: int | None = None) -> ScriptedExpert:
     base = env.unwrapped
     if base.task not in PLANS:
         raise ValueError(f"env: no expert for task {base.task!r}; known: {sorted(PLANS)}")
-    planner = Planner(np.random.default_rng(seed))
+    planner = Planner(np.random.default_rng(seed), rate=base.control_hz / PLAN_HZ)
     PLANS[base.task](base, planner)
     return ScriptedExpert(base, planner.points)

@@ -15,7 +15,8 @@ __all__ = ["PLANS"]
 
 @register_plan("count")
 def count_plan(env: count.CountEnv, plan: Planner) -> None:
-    """N scoop cycles (source -> pot, decision pose over the pot), scoop down, flower to pot."""
+    """N scoop cycles (source -> pot, decision pose over the pot), scoop down, flower to pot
+    (if the instruction has the flower)."""
     tip = count.TOOL_HALF[2]  # the scoop's centre sits at the grasp point
     # Every cycle leaves the source and the pot higher (HOVER + 0.04) than it arrives (HOVER):
     # the view after a dip or a dump then differs from the view before it, and the only repeated
@@ -30,6 +31,8 @@ def count_plan(env: count.CountEnv, plan: Planner) -> None:
         plan.go(*env.pot_xy, HOVER + 0.04, CLOSED, 10, label="decision")
     plan.new_cycle()
     plan.place(env.pad_xy, 0.008 + tip + 0.008)
+    if not env.plant_flower:
+        return
     plan.pick(env.flower_xy, count.FLOWER_HALF[2])
     plan.place(env.pot_xy, count.POT_HEIGHT + count.FLOWER_HALF[2] + 0.01)
     plan.go(*env.pot_xy, HOVER, OPEN, 4)
@@ -44,7 +47,7 @@ def timer_plan(env: timer.TimerEnv, plan: Planner) -> None:
     plan.go(*env.stove_xy, stove_z, CLOSED, 10)
     plan.go(*env.stove_xy, stove_z, OPEN, 3)
     # the wait starts at the release (end of opening) and ends ~3 steps into the next move
-    plan.hold(round(env.wait_target * env.control_hz) - 4, label="wait")
+    plan.hold(env.steps(env.wait_target) - round(4 * plan.rate), label="wait")
     plan.pick(env.pepper_xy, timer.PEPPER_HALF[2])
     pot_top = timer.STOVE_TOP + timer.POT_HEIGHT
     plan.place(env.stove_xy, pot_top + timer.PEPPER_HALF[2] + 0.01)

@@ -7,7 +7,7 @@ plate, is released on the table off the plate; success is a return within ``radi
 3 cm; the paper uses 2-4 cm) of the start centre.
 
 Instruction: ``"put the sponge on the plate, then put it back where it was"``. Default episode
-limit: 300 steps at 15 Hz.
+limit: 20 s (300 steps at 15 Hz).
 
 Stage fields (``info``): ``on_plate`` (the sponge was released on the plate), ``returned``
 (released off the plate after that), ``return_error`` (m, distance from the start at the
@@ -67,7 +67,7 @@ class RecallEnv(PandaTaskEnv):
             )
 
     def step_limit(self) -> int:
-        return 300
+        return self.steps(20.0)
 
     def build_scene(self, options: dict[str, Any]) -> None:
         spacing = {"start_xy": 0.0, "plate_xy": 0.2}

@@ -10,7 +10,7 @@ Success: pot on the stove, a wait within ``T +/- tolerance * T`` (default tolera
 
 Instruction: ``"put the pot on the stove, wait three seconds, then put the pepper in the pot"``;
 durations of 2, 3 or 4 whole seconds are supported. Default episode limit:
-``260 + 15 * T * 2`` steps at 15 Hz.
+``260 / 15 + 2 * T`` s, i.e. ``260 + 15 * T * 2`` steps at 15 Hz.
 
 Stage fields (``info``): ``pot_on_stove``, ``wait_s`` (seconds waited so far, final once the
 wait ended), ``left_wait``, ``wait_early`` / ``wait_late`` (left before / after the window),
@@ -75,7 +75,7 @@ class TimerEnv(PandaTaskEnv):
         self.wait_target = float(parse_number(instruction, "second", SUPPORTED_SECONDS))
 
     def step_limit(self) -> int:
-        return int(260 + 2 * self.control_hz * self.wait_target)
+        return self.steps(260 / 15 + 2 * self.wait_target)
 
     def build_scene(self, options: dict[str, Any]) -> None:
         spacing = {"stove_xy": 0.0, "pot_xy": 0.16, "pepper_xy": 0.12}

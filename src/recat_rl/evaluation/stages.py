@@ -5,11 +5,13 @@ Each task reports its raw stage fields at the end of an episode (see the task mo
 table row reads "x % of the rollouts reached this stage". Columns per task (paper names in
 brackets; N is the instructed count, T the instructed wait):
 
-- ``count`` (*Plant*): ``scoops_under`` 1 .. N-1 scoops ["1 scoop"], ``scoops_exact`` N scoops
-  ["2 scoops"], ``scoops_over`` more than N ["3 or more"] (mutually exclusive, by the scoops
-  made before the episode ended; 0 scoops counts in none), ``tool_down`` (the scoop was put
-  on the pad), ``flower_planted`` and ``success`` (exactly N scoops, tool down, flower planted;
-  the paper merges the last two because its flower is only planted after the scoops).
+- ``count`` (*Plant*): ``scoops_none`` no scoop ["0 scoops"], ``scoops_under`` 1 .. N-1
+  scoops ["1 scoop"], ``scoops_exact`` N scoops ["2 scoops"], ``scoops_over`` more than N
+  ["3 or more"] (mutually exclusive, by the scoops made before the episode ended; together
+  every rollout), ``tool_down`` (the scoop was put on the pad), ``flower_planted`` (only when
+  some episode's instruction has the flower stage, field ``plant_flower``, True if absent) and
+  ``success`` (exactly N scoops, tool down, flower planted if instructed; the paper merges the
+  last two because its flower is only planted after the scoops).
 - ``timer`` (*Pot timer*): ``pot_on_stove``, ``wait_early`` ["No wait": left the wait before
   the window], ``wait_late`` ["Wrong wait": left after the window, or still waiting past it],
   ``wait_ok`` ["~30 s wait"], ``pepper_in_pot``, ``success``.
@@ -21,10 +23,13 @@ Any other task gets one column per boolean stage field, then ``success``.
 
 Examples:
     >>> episodes = [{"scoops": 2, "tool_down": True, "flower_planted": True, "count_target": 2}]
-    >>> [c.label for c in stage_columns("count", episodes)][:3]
-    ['1 scoop', '2 scoops', '3 or more']
+    >>> [c.label for c in stage_columns("count", episodes)][:4]
+    ['0 scoops', '1 scoop', '2 scoops', '3 or more']
     >>> [c.counts(episodes[0], True) for c in stage_columns("count", episodes)]
-    [False, True, False, True, True, True]
+    [False, False, True, False, True, True, True]
+    >>> short = [{**episodes[0], "flower_planted": False, "plant_flower": False}]
+    >>> [c.key for c in stage_columns("count", short)][-2:]
+    ['tool_down', 'success']
 """
 
 from __future__ import annotations
@@ -78,6 +83,7 @@ def _count_columns(episodes: Sequence[Stages]) -> list[StageColumn]:
         exact = f"{n} scoop" + ("s" if n > 1 else "")
         over = f"{n + 1} or more"
     columns = [
+        StageColumn("scoops_none", "0 scoops", lambda s, _: s["scoops"] == 0),
         StageColumn("scoops_under", under, lambda s, _: 1 <= s["scoops"] < s["count_target"]),
         StageColumn("scoops_exact", exact, lambda s, _: s["scoops"] == s["count_target"]),
         StageColumn("scoops_over", over, lambda s, _: s["scoops"] > s["count_target"]),
@@ -85,8 +91,10 @@ def _count_columns(episodes: Sequence[Stages]) -> list[StageColumn]:
         StageColumn("flower_planted", "flower planted", _field("flower_planted")),
         StageColumn("success", "success", _success),
     ]
-    if n == 1:  # fewer than one scoop is no column (0 scoops counts in none)
-        columns.pop(0)
+    if n == 1:  # 1 .. N-1 scoops is no column
+        columns = [c for c in columns if c.key != "scoops_under"]
+    if not any(e.get("plant_flower", True) for e in episodes):
+        columns = [c for c in columns if c.key != "flower_planted"]
     return columns
 
 
