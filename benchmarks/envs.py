@@ -7,7 +7,10 @@ For each task (count, timer, recall, pick_place):
   ``--steps`` steps (episodes restart as needed; resets included);
 * expert success over ``--episodes`` episodes (default 50, seeds 0..N-1, no rendering: the
   expert uses privileged state, and rendering does not change the physics), with the episode
-  length (mean / std / min / max) and the task's stage counts;
+  length (mean / std / min / max) and the task's stage counts, at the task's defaults (15 Hz,
+  fully random scenes) and in the env options of the study (``expert_study``:
+  ``StudyConfig().env_options(task)``, the demo's 5 Hz, jittered scenes, count without the
+  flower);
 * seconds per demonstration of ``recat_rl.data.collect`` (TorchRL env, rendering on, writing the
   memmap episode) over ``--collect-episodes`` episodes, and the implied minutes for 50.
 
@@ -35,10 +38,11 @@ from recat_rl.envs.pick_place import PickPlaceEnv
 from recat_rl.envs.probes import expert_trajectory
 from recat_rl.envs.recall import RecallEnv
 from recat_rl.envs.timer import TimerEnv
+from recat_rl.study import StudyConfig
 
 ENVS = {"count": CountEnv, "timer": TimerEnv, "recall": RecallEnv, "pick_place": PickPlaceEnv}
 STAGES = {
-    "count": ["tool_down", "flower_planted"],
+    "count": ["tool_down", "flower_planted", "plant_flower"],
     "timer": ["pot_on_stove", "wait_early", "wait_late", "wait_ok", "pepper_in_pot"],
     "recall": ["on_plate", "returned_right", "returned_wrong"],
     "pick_place": ["grasped", "placed"],
@@ -62,8 +66,8 @@ def steps_per_second(cls, steps: int, **options) -> float:
     return rate
 
 
-def expert_success(task: str, cls, episodes: int) -> dict:
-    env = cls(render_images=False)
+def expert_success(task: str, cls, episodes: int, **options) -> dict:
+    env = cls(render_images=False, **options)
     lengths, finals = [], []
     for seed in range(episodes):
         traj = expert_trajectory(env, seed)
@@ -89,6 +93,13 @@ def expert_success(task: str, cls, episodes: int) -> dict:
     return out
 
 
+def study_options(task: str) -> dict:
+    """The study's env options of ``task`` but the image size (the expert runs unrendered)."""
+    options = StudyConfig().env_options(task)
+    options.pop("image_size")
+    return options
+
+
 def collect_seconds(task: str, episodes: int, image_size: int) -> float:
     with tempfile.TemporaryDirectory() as out:
         config = CollectConfig(
@@ -112,6 +123,7 @@ def main() -> None:
             "steps_per_s_render": steps_per_second(cls, args.steps, image_size=args.image_size),
             "steps_per_s_no_render": steps_per_second(cls, args.steps, render_images=False),
             "expert": expert_success(task, cls, args.episodes),
+            "expert_study": expert_success(task, cls, args.episodes, **study_options(task)),
             "collect_s_per_episode": collect_seconds(task, args.collect_episodes, args.image_size),
         }
         row["collect_50_min"] = 50 * row["collect_s_per_episode"] / 60
@@ -121,13 +133,14 @@ def main() -> None:
         "config": vars(args),
         "load_average": os.getloadavg(),
         "control_hz": 15,
+        "study_options": {task: study_options(task) for task in ENVS},
         "cameras": ["side", "wrist"],
         "tasks": results,
     }
     path = write_results("envs", payload)
     header = (
         f"{'task':<11}{'steps/s render':>15}{'steps/s no-render':>18}{'expert success':>16}"
-        f"{'ep len':>12}{'s/demo':>8}{'50 demos':>10}"
+        f"{'ep len':>12}{'s/demo':>8}{'50 demos':>10}{'study expert':>14}{'ep len':>9}"
     )
     print(header)
     for task, r in results.items():
@@ -136,6 +149,7 @@ def main() -> None:
             f"{task:<11}{r['steps_per_s_render']:>15.0f}{r['steps_per_s_no_render']:>18.0f}"
             f"{e['success']:>15.0%} {e['length_mean']:>7.0f}+-{e['length_std']:<3.0f}"
             f"{r['collect_s_per_episode']:>8.1f}{r['collect_50_min']:>8.1f} min"
+            f"{r['expert_study']['success']:>13.0%} {r['expert_study']['length_mean']:>8.0f}"
         )
     print(f"wrote {path}")
 

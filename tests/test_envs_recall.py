@@ -54,3 +54,17 @@ def test_memoryless_replay_returns_to_the_wrong_place(seen, two_starts):
     assert b["on_plate"] and b["returned"] and b["returned_wrong"] and not b["success"]
     gap = np.linalg.norm(np.subtract(STARTS[0], STARTS[1]))
     assert abs(b["return_error"] - gap) < 0.01  # it brought the sponge to A's start
+
+
+def test_expert_returns_the_sponge_at_5_hz_in_jittered_scenes():
+    """The study's setting: the plate jitters by up to 3 cm, the sponge's start stays random."""
+    env = RecallEnv(render_images=False, control_hz=5, layout_seed=0, layout_jitter=0.03)
+    plates, starts = [], []
+    for seed in range(3):
+        traj = expert_trajectory(env, seed)
+        assert traj.infos[-1]["success"] and len(traj.actions) <= env.max_steps / 1.5
+        plates.append(env.plate_xy)
+        starts.append(env.start_xy)
+    env.close()
+    assert 0 < np.ptp(plates, axis=0).max() <= 0.06  # jittered around one nominal plate
+    assert np.ptp(starts, axis=0).max() > 0.06  # the memory cue is not confined to the jitter

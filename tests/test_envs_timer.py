@@ -77,3 +77,17 @@ def test_memoryless_replay_cannot_time(seen):
     last = infos[-1]
     assert last["pot_on_stove"] and not last["success"]
     assert not last["left_wait"]  # every wait step looks like the first one: it never moves on
+
+
+@pytest.mark.parametrize("seconds", [2, 3, 4])
+def test_expert_waits_within_the_window_at_5_hz_in_jittered_scenes(seconds):
+    """The study's setting: fewer, longer actions (the wait is 5 * T steps), a jittered scene."""
+    env = TimerEnv(render_images=False, control_hz=5, layout_seed=0, layout_jitter=0.03)
+    for seed in range(3):
+        traj = expert_trajectory(env, seed, options={"instruction": instruction(str(seconds))})
+        last = traj.infos[-1]
+        assert last["success"] and last["wait_ok"]
+        assert abs(last["wait_s"] - seconds) <= 0.1 * seconds + 1e-9
+        )
+        assert len(traj.actions) <= env.max_steps / 1.5
+    env.close()

@@ -142,7 +142,7 @@ class TimerEnv(PandaTaskEnv):
 
     def stage(self) -> dict[str, Any]:
         left = self.wait_end is not None
-        window = self.tolerance * self.wait_target
+        window = self.tolerance * self.wait_target + 1e-9  # inclusive, whatever the rounding
         wait = self.wait_s
         return {
             "pot_on_stove": self.pot_on_stove,
