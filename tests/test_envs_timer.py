@@ -88,6 +88,5 @@ def test_expert_waits_within_the_window_at_5_hz_in_jittered_scenes(seconds):
         last = traj.infos[-1]
         assert last["success"] and last["wait_ok"]
         assert abs(last["wait_s"] - seconds) <= 0.1 * seconds + 1e-9
-        )
         assert len(traj.actions) <= env.max_steps / 1.5
     env.close()
