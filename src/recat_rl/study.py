@@ -104,6 +104,9 @@ class StudyConfig:
     videos: int = 1
     """rollout videos per task and method"""
     seed: int = 0
+    threads: int | None = None
+    """torch intra-op threads of this process (None: torch's default; 1 on a machine shared
+    with other jobs, where spinning threads wait on each other)"""
 
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
@@ -207,6 +210,8 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     """Run the study (module docstring); returns what ``table.json`` holds."""
     for method in cfg.methods:
         cfg.policy_config(method)  # fail on an unknown method before any work
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     start = time.perf_counter()
     times: dict[str, float] = {}
@@ -261,13 +266,14 @@ BASELINES = (
     "diffusion_policy_h",
 )
 PROFILES: dict[str, StudyConfig] = {
-    # 2 CPU cores, under 30 minutes: the main comparison on the three memory tasks.
+    # 2 CPU cores: the main comparison on the three memory tasks, 20 rollouts per cell.
     "quick": StudyConfig(
         out="runs/table_quick",
         methods=("recat", "no_memory", "short_history"),
-        demos=20,
-        steps=150,
-        episodes=6,
+        demos=40,
+        steps=600,
+        decoder_steps=32,
+        episodes=20,
         videos=0,
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
