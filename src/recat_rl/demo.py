@@ -21,6 +21,7 @@ Rerunning continues where it stopped.
 
 from __future__ import annotations
 
+import resource
 import sys
 from pathlib import Path
 
@@ -34,7 +35,8 @@ DEMO = StudyConfig(
     tasks=("count",),
     methods=("recat", "no_memory"),
     demos=40,
-    steps=600,
+    steps=400,
+    decoder_steps=32,
     episodes=20,
 )
 
@@ -57,7 +59,9 @@ def bench(argv: list[str] | None = None) -> int:
     """``recat-rl bench demo``: the demo, recorded to ``benchmarks/results/demo.json``: the
     config, the demonstration and evaluation seeds, per method the rollouts, successes and
     success rate with its Wilson interval, the stage table (the share of rollouts per stage,
-    e.g. 1 / 2 / 3+ scoops), the peak memory, and the wall time of every stage and in total."""
+    e.g. 1 / 2 / 3+ scoops), the peak memory (per method in evaluation, and the peak resident
+    set of this process, training included, and of its largest child process, an env worker),
+    and the wall time of every stage and in total."""
     result = run_study(_cli(argv, "recat-rl bench demo"))
     methods = {}
     for method, agg in result["aggregated"].items():
@@ -70,7 +74,11 @@ def bench(argv: list[str] | None = None) -> int:
         }
         methods[method]["peak_memory"] = agg["peak_memory"]
     keep = {k: result[k] for k in ("config", "seeds", "success", "wall_time")}
+    peak = {
+        "this_process_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "largest_child_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+    }
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / "demo.json", {**keep, "methods": methods})
+    write_json_atomic(path / "demo.json", {**keep, "methods": methods, "peak_rss": peak})
     return 0
