@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 from recat_rl.cli import main
-from recat_rl.study import StudyConfig, run_study
+from recat_rl.demo import DEMO
+from recat_rl.envs.count import SHORT_INSTRUCTION
+from recat_rl.study import EVAL_SEED, PROFILES, StudyConfig, run_study
 
 
 def read_json(path):
@@ -45,10 +47,20 @@ def test_every_task_and_method_is_trained_evaluated_and_tabled(study):
     assert saved["wall_time"]["total_s"] > 0
 
 
-def test_the_demos_share_the_fixed_scene_and_evaluation_uses_it(study):
+def test_the_demos_jitter_one_nominal_scene_and_the_seeds_are_recorded(study):
     cfg, _ = study
     header = read_json(f"{cfg.out}/recall/demos/manifest.json")
     assert header["options"]["layout_seed"] == 0
+    assert header["options"]["layout_jitter"] == 0.03 and header["options"]["control_hz"] == 5.0
+    seeds = read_json(f"{cfg.out}/table.json")["seeds"]["recall"]
+    assert seeds["evaluation"] == [EVAL_SEED, EVAL_SEED + 1]
+    assert seeds["demonstration"] == [0]
+
+
+@pytest.mark.parametrize("cfg", [DEMO, PROFILES["quick"]], ids=["demo", "quick"])
+def test_the_cpu_studies_evaluate_20_rollouts_from_random_scenes(cfg):
+    assert cfg.episodes >= 20 and cfg.layout_seed is not None and cfg.layout_jitter > 0
+    assert cfg.env_options("count")["instruction"] == SHORT_INSTRUCTION
 
 
 def test_rerun_reuses_finished_work(study):
