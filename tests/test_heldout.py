@@ -76,9 +76,13 @@ def eval_starts(cfg: StudyConfig, task: str) -> list[np.ndarray]:
     return starts
 
 
-def nearest(a: list[np.ndarray], b: list[np.ndarray]) -> float:
-    """The smallest max-abs difference between a start of ``a`` and one of ``b``."""
-    return min(float(np.abs(x - y).max()) for x in a for y in b)
+def nearest(a: list[np.ndarray], b: list[np.ndarray], part: slice = slice(None)) -> float:
+    """The smallest max-abs difference between a start of ``a`` and one of ``b`` (in ``part``:
+    ``ARM`` the joints and width, ``OBJECTS`` the object positions)."""
+    return min(float(np.abs(x[part] - y[part]).max()) for x in a for y in b)
+
+
+ARM, OBJECTS = slice(0, 8), slice(8, None)
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +98,9 @@ def cfg(tmp_path_factory):
 
 def test_evaluation_starts_are_disjoint_from_demonstration_starts(cfg):
     demos, evals = demo_starts(cfg, "count"), eval_starts(cfg, "count")
-    assert nearest(demos, evals) > 1e-3  # every start differs by more than 1 mm / 1 mrad
-    assert nearest(demos[:1], demos[1:]) > 1e-3  # and the demonstrations from each other
+    for part in (ARM, OBJECTS):  # the arm and the objects: by more than 1 mrad / 1 mm
+        assert nearest(demos, evals, part) > 1e-3
+        assert nearest(demos[:1], demos[1:], part) > 1e-3  # the demonstrations differ too
     seeds = study_seeds(cfg, "count")
     assert not set(seeds["demonstration"]) & set(seeds["evaluation"])
 
