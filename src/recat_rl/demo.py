@@ -35,7 +35,7 @@ DEMO = StudyConfig(
     tasks=("count",),
     methods=("recat", "no_memory"),
     demos=40,
-    steps=400,
+    steps=1500,
     decoder_steps=32,
     episodes=20,
 )
