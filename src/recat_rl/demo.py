@@ -22,7 +22,6 @@ Rerunning continues where it stopped.
 from __future__ import annotations
 
 import resource
-import sys
 from pathlib import Path
 
 import tyro
@@ -46,12 +45,7 @@ def _cli(argv: list[str] | None, prog: str) -> StudyConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = _cli(argv, "recat-rl demo")
-    try:
-        run_study(cfg)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"recat-rl demo: {err}", file=sys.stderr)
-        return 2
+    run_study(_cli(argv, "recat-rl demo"))  # input errors: one line, from recat_rl.cli
     return 0
 
 

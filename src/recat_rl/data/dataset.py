@@ -17,16 +17,24 @@ Examples:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
 
-from tensordict import TensorDict
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from torchrl.envs.transforms import NextStateReconstructor
 
-from recat_rl.data.episodes import BUFFER, finished_episodes, merged_storage
+from recat_rl.data.episodes import (
+    BUFFER,
+    MANIFEST,
+    dataset_lock,
+    finished_episodes,
+    merged_storage,
+    read_manifest,
+    write_json_atomic,
+)
 from recat_rl.data.stats import compute_stats, load_stats, save_stats
 from recat_rl.keys import ACTION, STATE
 
@@ -34,19 +42,44 @@ EPISODE_KEY = "episode"
 CAMERAS = ("side", "wrist")
 
 
+def dataset_identity(path: str | os.PathLike) -> dict:
+    """What a training run records of its dataset: ``{"task", "manifest_sha256", "episodes"}``
+    (the hash of ``manifest.json``'s canonical JSON: task, env options, seed and every episode).
+
+    Examples:
+        >>> dataset_identity("/nonexistent")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: data: /nonexistent has no manifest.json (not a folder of recat-rl collect)
+    """
+    manifest = read_manifest(path)
+    if manifest is None:
+        raise FileNotFoundError(
+            f"data: {path} has no {MANIFEST} (not a folder of recat-rl collect)"
+        )
+    canonical = json.dumps(manifest, sort_keys=True, separators=(",", ":"))
+    return {
+        "task": manifest.get("task"),
+        "manifest_sha256": hashlib.sha256(canonical.encode()).hexdigest(),
+        "episodes": len(manifest["episodes"]),
+    }
+
+
 def dataset_stats(path: str | os.PathLike) -> dict:
-    """Normalization statistics of a dataset folder (cached in ``stats.json``)."""
+    """Normalization statistics of a dataset folder (cached in ``stats.json``, written
+    atomically under the dataset lock, for the episodes listed in ``stats_episodes.json``)."""
     path = Path(path)
-    merged_storage(path)  # (re)builds DIR/buffer if the episodes changed
-    indices = finished_episodes(path)
-    cache = path / "stats.json"
-    tag = path / "stats_episodes.json"
-    if cache.exists() and tag.exists() and json.loads(tag.read_text()) == indices:
-        return load_stats(cache)
-    data = TensorDict.load_memmap(path / BUFFER).select(ACTION, STATE)  # memory-mapped
-    stats = compute_stats(data)
-    save_stats(stats, cache)
-    tag.write_text(json.dumps(indices))
+    cache, tag = path / "stats.json", path / "stats_episodes.json"
+    merged_storage(path)  # refuses an empty or damaged folder before any lock file is made
+    with dataset_lock(path):  # re-entrant: merged_storage takes it too
+        storage = merged_storage(path)  # (re)built if the episodes changed meanwhile
+        indices = json.loads((path / BUFFER / "episodes.json").read_text())
+        if cache.exists() and tag.exists() and json.loads(tag.read_text()) == indices:
+            return load_stats(cache)
+        data = storage[: len(storage)].select(ACTION, STATE)  # memory-mapped
+        stats = compute_stats(data)
+        save_stats(stats, cache)
+        write_json_atomic(tag, indices)
     return stats
 
 

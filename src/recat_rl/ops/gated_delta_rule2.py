@@ -27,7 +27,8 @@ matmul below it, split at the step ``r`` before the block:
 ``Gam_t - Gam_j = (Gam_t - Gam_r) + (Gam_r - Gam_j)``. Every exponent is a difference
 ``Gam_i - Gam_j`` with ``i >= j``, never ``exp(-Gam)`` alone, so nothing overflows however strong
 the decay (the decay must be ``<= 0``). Resets use the same episode masks as the gated delta rule,
-so sums and gradients stay finite.
+so sums and gradients stay finite; non-finite inputs are handled as there
+(:mod:`recat_rl.ops.nonfinite`), and so are the dtypes (:mod:`recat_rl.ops.precision`).
 
 Examples:
     >>> import torch
@@ -52,16 +53,18 @@ from __future__ import annotations
 import torch
 
 from recat_rl.ops._checks import check_reset, check_shape
+from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.gated_delta_rule import (
     EpisodeMasks,
     check_chunk_size,
-    compute_dtype,
     from_chunks,
     masked_exp,
     pass_states,
     solve_unit_lower,
     to_chunks,
 )
+from recat_rl.ops.nonfinite import FiniteInputs
+from recat_rl.ops.precision import compute_dtype
 
 SUB_BLOCK = 8  # rows per block of decayed_scores
 
@@ -104,7 +107,8 @@ def decayed_scores(
             r = G[..., i0 - 1 : i0, :]
             left = xi * torch.exp(Gi - r)
             right = k[..., :i0, :] * torch.exp(r - G[..., :i0, :])
-            parts.insert(0, (left @ right.transpose(-1, -2)) * pair[..., i0:i1, :i0])
+            below = left @ right.transpose(-1, -2)
+            parts.insert(0, torch.where(pair[..., i0:i1, :i0], below, below.new_zeros(())))
         rows.append(torch.cat(parts, dim=-1))
     return torch.cat(rows, dim=-2)
 
@@ -121,6 +125,7 @@ def gated_delta_rule2_chunked(
     reset: torch.Tensor | None = None,
     chunk_size: int = 64,
     scale: float | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gated DeltaNet-2 over a whole sequence, chunked (see the module docstring).
 
@@ -134,6 +139,8 @@ def gated_delta_rule2_chunked(
         reset: bool ``[B, T]``; the state is zeroed before step ``t`` where true.
         chunk_size: steps per chunk; ``T`` need not be a multiple of it.
         scale: output scale, default ``K ** -0.5``.
+        backend: the kernel (:mod:`recat_rl.ops.backends`: ``"torch"``, ``"fla"``; default
+            automatic).
 
     Returns:
         ``o [B, T, H, V]`` in the input dtype and the final state ``[B, H, K, V]`` in float32
@@ -144,10 +151,27 @@ def gated_delta_rule2_chunked(
     V = v.shape[-1]
     check_reset(reset, B, T)
     check_chunk_size(chunk_size)
-    dtype, ct = q.dtype, compute_dtype(q)
+    fast = fast_kernel("gated_deltanet2", "chunked", backend, q)
+    if fast is not None:
+        return fast(
+            q,
+            k,
+            v,
+            log_decay,
+            erase,
+            write,
+            state=state,
+            reset=reset,
+            chunk_size=chunk_size,
+            scale=scale,
+        )
+    dtype = q.dtype
+    inputs = (q, k, v, log_decay, erase, write)
+    ct = compute_dtype(*inputs, *(() if state is None else (state,)))
     scale = K**-0.5 if scale is None else scale
-    S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else state.to(ct)
-    q, k, v, g, b, w = (to_chunks(x, chunk_size, ct) for x in (q, k, v, log_decay, erase, write))
+    fin = FiniteInputs(inputs, None if state is None else (state,), reset)
+    S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else fin.states[0].to(ct)
+    q, k, v, g, b, w = (to_chunks(x, chunk_size, ct) for x in fin.inputs)
     m = EpisodeMasks(reset, B, T, chunk_size, q.device)
 
     G = g.cumsum(-2)  # [B, H, N, C, K]
@@ -161,7 +185,8 @@ def gated_delta_rule2_chunked(
     through = masked_exp(G[..., -1, :], m.through.unsqueeze(-1))  # [B, H, N, K]
     M = torch.diag_embed(through) - Kd.transpose(-1, -2) @ W
     o, S = pass_states(S, QW, P @ U0, M, Kd.transpose(-1, -2) @ U0, scale)
-    return from_chunks(o, T, dtype), S
+    o, S = fin.finish(from_chunks(o, T, ct), S)
+    return o.to(dtype), S
 
 
 def gated_delta_rule2_step(
@@ -174,6 +199,7 @@ def gated_delta_rule2_step(
     state: torch.Tensor,
     *,
     scale: float | None = None,
+    backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One step of Gated DeltaNet-2: ``q, k, log_decay, erase [B, H, K]``, ``v, write [B, H, V]``,
     ``state [B, H, K, V]`` -> ``(o [B, H, V], new state)``.
@@ -182,7 +208,10 @@ def gated_delta_rule2_step(
     ``q``, ``k`` L2-normalized.
     """
     _check_args(q, k, v, log_decay, erase, write, state, ("B",))
-    dtype, ct = q.dtype, compute_dtype(q)
+    fast = fast_kernel("gated_deltanet2", "step", backend, q)
+    if fast is not None:
+        return fast(q, k, v, log_decay, erase, write, state, scale=scale)
+    dtype, ct = q.dtype, compute_dtype(q, k, v, log_decay, erase, write, state)
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     q, k, v, g, b, w = (x.to(ct) for x in (q, k, v, log_decay, erase, write))
     S = g.exp().unsqueeze(-1) * state.to(ct)
