@@ -34,9 +34,10 @@ DEMO = StudyConfig(
     tasks=("count",),
     methods=("recat", "no_memory"),
     demos=40,
-    steps=1500,
+    steps=1200,
     decoder_steps=32,
     episodes=20,
+    threads=1,
 )
 
 

@@ -105,8 +105,8 @@ class StudyConfig:
     """rollout videos per task and method"""
     seed: int = 0
     threads: int | None = None
-    """torch intra-op threads of this process (None: torch's default; 1 on a machine shared
-    with other jobs, where spinning threads wait on each other)"""
+    """torch intra-op threads of this process (None: torch's default; the CPU profiles use 1: a
+    tiny-preset step at load 3-5 on 2 cores took 0.40 s with 1 thread and 4.3 s with 2)"""
 
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
@@ -271,10 +271,11 @@ PROFILES: dict[str, StudyConfig] = {
         out="runs/table_quick",
         methods=("recat", "no_memory", "short_history"),
         demos=40,
-        steps=1200,
+        steps=1000,
         decoder_steps=32,
         episodes=20,
         videos=0,
+        threads=1,
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
     "full": StudyConfig(
