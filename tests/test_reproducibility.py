@@ -108,7 +108,9 @@ def test_train_emits_no_torchrl_info_line(demos, tmp_path):
     here first, so that the handler is known to see them); ``train`` holds them back (they
     would break the progress bar)."""
     logger, handler = logging.getLogger("torchrl"), Records()
+    level = logger.level
     logger.addHandler(handler)
+    logger.setLevel(logging.INFO)  # whatever an earlier test in this process left
     try:
         control = tmp_path / "control"
         shutil.copytree(demos, control)
@@ -124,3 +126,4 @@ def test_train_emits_no_torchrl_info_line(demos, tmp_path):
         assert [r.getMessage() for r in handler.records if r.levelno < logging.WARNING] == []
     finally:
         logger.removeHandler(handler)
+        logger.setLevel(level)

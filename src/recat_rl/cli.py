@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import errno
 import importlib
-import logging
 import sys
+
+from recat_rl.logs import quiet_torchrl
 
 # name -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -64,10 +65,10 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its per-buffer INFO lines
     module, func = COMMANDS[name][0].split(":")
     try:
-        return int(getattr(importlib.import_module(module), func)(rest) or 0)
+        with quiet_torchrl():  # its per-buffer INFO lines would break the progress bars
+            return int(getattr(importlib.import_module(module), func)(rest) or 0)
     except (ValueError, FileNotFoundError) as err:
         return _fail(name, err, 2)
     except FloatingPointError as err:

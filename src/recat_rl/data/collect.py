@@ -32,7 +32,6 @@ Examples:
 from __future__ import annotations
 
 import json
-import logging
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -61,6 +60,7 @@ from recat_rl.data.episodes import (
 )
 from recat_rl.envs import base_task, make_env, make_expert
 from recat_rl.envs.registry import task_name
+from recat_rl.logs import quiet_torchrl
 
 META = "attempt.json"
 COLLECT_LOCK = ".collect.lock"
@@ -167,6 +167,7 @@ def _rerecord(root: Path, env, entry: dict) -> None:
         write_episode(root, entry["index"], _compact(td, entry["index"]), {META: entry})
 
 
+@quiet_torchrl()  # TorchRL's INFO line per episode storage would break the progress bar
 def collect(config: CollectConfig, on_episode: Callable[[int], None] | None = None) -> list[int]:
     """Collect until ``config.out`` holds ``config.episodes`` episodes; return their indices."""
     if isinstance(config.episodes, bool) or not isinstance(config.episodes, int):
@@ -254,7 +255,6 @@ def _collect(root: Path, config: CollectConfig, header: dict, env, on_episode) -
 def main(argv: list[str]) -> int:
     """Entry point of ``recat-rl collect``."""
     config = tyro.cli(CollectConfig, args=argv, prog="recat-rl collect")
-    logging.getLogger("torchrl").setLevel(logging.WARNING)  # keep the progress bar readable
     indices = collect(config)
     out = config.out or f"demos/{task_name(config.task)}"
     print(f"{len(indices)} episodes in {os.path.abspath(out)}")

@@ -53,7 +53,8 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -381,3 +382,31 @@ def make_memory_cell(
     return MemoryCell(
         kind, d_model, in_key=in_key, out_key=out_key, state_key_prefix=prefix, **options
     )
+
+
+@contextlib.contextmanager
+def without_next_state(module: torch.nn.Module) -> Iterator[None]:
+    """Within the block, every :class:`MemoryCell` in ``module`` skips its recurrent-mode
+    ``("next", key)`` grids (``next_state=False``); each cell's setting is restored after.
+
+    For losses that read only the outputs (imitation): the grids hold ``T`` states per row
+    (a KV cache of ``max_context`` steps per step for attention), which costs more than the
+    scan. Outputs are unchanged.
+
+    Examples:
+        >>> cell = MemoryCell("mamba2", 32, in_key="x", out_key="y", d_state=16, head_dim=16)
+        >>> with without_next_state(cell):
+        ...     cell.next_state
+        False
+        >>> cell.next_state
+        True
+    """
+    cells = [m for m in module.modules() if isinstance(m, MemoryCell)]
+    saved = [c.next_state for c in cells]
+    for c in cells:
+        c.next_state = False
+    try:
+        yield
+    finally:
+        for c, s in zip(cells, saved, strict=True):
+            c.next_state = s

@@ -47,6 +47,7 @@ from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
+from recat_rl.modules.memory_cell import without_next_state
 from recat_rl.nn import parameter_counts
 from recat_rl.nn.decoder import FlowMatchingDecoder
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
@@ -268,7 +269,7 @@ class ReCATPolicy(ChunkedPolicy):
             *(self.memory.state_keys() if self.memory else []),
             strict=False,
         )
-        with set_recurrent_mode(True):
+        with set_recurrent_mode(True), without_next_state(self):  # the loss reads no next state
             self.encoder(td)
             if self.memory is not None:
                 self.memory(td)

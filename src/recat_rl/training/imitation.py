@@ -18,12 +18,9 @@ Examples:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import logging
 import os
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +30,7 @@ from tensordict import NonTensorStack, TensorDictBase, pad_sequence
 from recat_rl import keys
 from recat_rl.data.dataset import EPISODE_KEY, dataset_stats
 from recat_rl.data.episodes import merged_storage
+from recat_rl.logs import quiet_torchrl
 from recat_rl.modules.diffusion_policy import DiffusionPolicy
 from recat_rl.modules.memory import MEMORY_KINDS
 from recat_rl.modules.policy import ReCATPolicy
@@ -335,26 +333,6 @@ def train(config: ImitationConfig) -> dict:
             policy, policy.loss, batches, config.train, model_config=policy_config.to_dict()
         )
         return trainer.fit(resume=config.resume)
-
-
-@contextlib.contextmanager
-def quiet_torchrl() -> Iterator[None]:
-    """Within the block, the ``torchrl`` logger shows warnings and errors only (its level is
-    restored after).
-
-    Examples:
-        >>> import logging
-        >>> with quiet_torchrl():
-        ...     logging.getLogger("torchrl").isEnabledFor(logging.INFO)
-        False
-    """
-    logger = logging.getLogger("torchrl")
-    level = logger.level
-    logger.setLevel(max(level, logging.WARNING))
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
 
 
 def load_policy(path: str | os.PathLike, *, ema: bool = True) -> ReCATPolicy:
