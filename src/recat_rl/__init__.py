@@ -2,7 +2,7 @@
 
 Layers (imports point downwards only): ``ops`` (kernels) -> ``nn`` (blocks) -> ``modules``
 (TensorDict modules) -> ``envs`` / ``data`` -> ``training`` / ``evaluation`` -> ``cli``.
-See ``DESIGN.md`` in the shared folder and ``CONTRIBUTING.md``.
+See ``docs/design.md`` (the design contract) and ``CONTRIBUTING.md``.
 """
 
 __version__ = "0.1.0"

@@ -1,6 +1,6 @@
 """``ChunkedActionQueue``: replan action chunks only for the rows whose queue is empty.
 
-Per row and control step (DESIGN.md, "Policy step semantics"):
+Per row and control step (docs/design.md, "Policy step semantics"):
 
 * if the row starts an episode (``is_init``) or has executed ``k`` actions of its chunk, the
   decoder samples a new chunk ``A [K, d_a]`` from ``(z_t, m_t)`` (N Euler steps of the flow,

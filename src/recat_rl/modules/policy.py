@@ -1,6 +1,6 @@
 """``ReCATPolicy``: observation encoder -> recurrent memory -> flow-matching decoder + action queue.
 
-A :class:`~tensordict.nn.TensorDictSequential` of four TensorDict modules (DESIGN.md, "Policy
+A :class:`~tensordict.nn.TensorDictSequential` of four TensorDict modules (docs/design.md, "Policy
 step semantics"):
 
 1. ``encoder`` (:class:`ObservationEncoder`): cameras, proprioception, instruction -> ``z_t``;

@@ -1,6 +1,6 @@
 """Flow-matching helpers: tau sampling, the noisy interpolant, its target, the loss, Euler sampling.
 
-Convention (DESIGN.md, the paper's "Observation and memory conditioned Action Generation"):
+Convention (docs/design.md, the paper's "Observation and memory conditioned Action Generation"):
 noise ``X_0 ~ N(0, I)``, data ``A`` (a normalized action chunk ``[B, K, d_a]``), flow time
 ``tau in [0, 1]``,
 
