@@ -74,11 +74,14 @@ class Sizes:
     damage: int = 10
     concurrent_episodes: int = 5
     readers: int = 2
+    collect_kill_s: float = 3.0
+    """``collect`` is killed up to this long after it wrote a new episode (a short collection
+    on a quiet machine finishes within a second or two of its first episode)"""
 
 
 QUICK = Sizes(
     episodes=3, kill_collect=2, kill_train=1, train_steps=4, damage=3, concurrent_episodes=3,
-    readers=0,
+    readers=0, collect_kill_s=0.3,
 )  # fmt: skip
 
 
@@ -126,12 +129,14 @@ def _kill_after(proc: subprocess.Popen, ready, delay: float, timeout: float = 30
     return killed
 
 
-def kill_collect(work: Path, reference: Path, rng: random.Random, kills: int) -> dict:
+def kill_collect(
+    work: Path, reference: Path, rng: random.Random, kills: int, max_delay: float = 3.0
+) -> dict:
     out = work / "kill_collect"
     n = len(finished_episodes(reference))
     delays, on_disk = [], []
     for _ in range(kills):
-        delay = round(rng.uniform(0.0, 3.0), 2)
+        delay = round(rng.uniform(0.0, max_delay), 2)
         cmd = _cli("collect", *TASK, "--episodes", str(n), "--out", str(out))
         proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         had = len(finished_episodes(out))
@@ -296,7 +301,7 @@ def run_all(work: Path, sizes: Sizes, seed: int = 0) -> list[dict]:
     rng = random.Random(seed)
     reference = work / "reference"
     collect(collect_config(reference, sizes.episodes))
-    results = [kill_collect(work, reference, rng, sizes.kill_collect)]
+    results = [kill_collect(work, reference, rng, sizes.kill_collect, sizes.collect_kill_s)]
     results.append(kill_train(work, reference, rng, sizes.kill_train, sizes.train_steps))
     results += damage(work, reference, rng, sizes.damage)
     results.append(concurrent_readers(work, sizes.concurrent_episodes, sizes.readers))

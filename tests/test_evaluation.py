@@ -310,6 +310,7 @@ def test_aggregate_stagewise_counts_and_average():
     assert (count["episodes"], count["successes"], count["success_rate"]) == (4, 2, 0.5)
     assert count["success_ci"] == list(wilson_interval(2, 4))
     assert {k: v["count"] for k, v in count["stages"].items()} == {
+        "scoops_none": 0,
         "scoops_under": 1,
         "scoops_exact": 2,
         "scoops_over": 1,
@@ -317,7 +318,8 @@ def test_aggregate_stagewise_counts_and_average():
         "flower_planted": 2,
         "success": 2,
     }
-    assert [v["label"] for v in count["stages"].values()][:3] == [
+    assert [v["label"] for v in count["stages"].values()][:4] == [
+        "0 scoops",
         "1 scoop",
         "2 scoops",
         "3 or more",
@@ -384,6 +386,7 @@ def test_tables_plot_and_video(tmp_path):
     lines = table.splitlines()
     header = lines[0]
     for label in [
+        "0 scoops",
         "1 scoop",
         "2 scoops",
         "3 or more",
@@ -393,7 +396,7 @@ def test_tables_plot_and_video(tmp_path):
     ]:
         assert label in header
     assert header.endswith("| Avg. |")
-    assert lines[2].startswith("| ReCAT | 25 | 50 | 25 |") and lines[2].endswith("| 50 |")
+    assert lines[2].startswith("| ReCAT | 0 | 25 | 50 | 25 |") and lines[2].endswith("| 50 |")
     assert lines[3].startswith("| no memory |") and lines[3].count("--") == 6  # no timer
     summary = summary_table({"ReCAT": recat})
     assert "50% [15, 85]" in summary and "SPARC" in summary

@@ -70,6 +70,7 @@ def test_only_recorded_episodes_render_the_camera_at_the_requested_size():
         "scoops": 0,
         "tool_down": False,
         "flower_planted": False,
+        "plant_flower": True,
         "count_target": 2,
         "success": False,
     }
@@ -122,7 +123,7 @@ def test_overlay_follows_the_stage_of_a_real_rollout():
     )
     after = frame_caption("count", result.instruction, first, result.frame_stages[first], 15)
     assert before.top == after.top == result.instruction
-    assert before.bottom[0].endswith("stage: start") and before.bottom[1] == "scoops: 0 of 2"
+    assert before.bottom[0].endswith("stage: 0 scoops") and before.bottom[1] == "scoops: 0 of 2"
     assert after.bottom[0].endswith("stage: 1 scoop") and after.bottom[1] == "scoops: 1 of 2"
     assert after.bottom[0].startswith(f"step {first} ({first / 15:.1f} s)")
     # drawn on the same frame, only the bottom band differs

@@ -100,6 +100,13 @@ def test_bad_input_raises_value_error_naming_it(rule):
     bigger = build_mixer(rule, 2 * D, **wider).init_state(2)
     with pytest.raises(ValueError, match="state"):
         mixer.step(torch.randn(2, D), bigger)
+    with pytest.raises(ValueError, match="x: expected a floating-point tensor"):
+        mixer(torch.ones(2, 5, D, dtype=torch.long))
+    with pytest.raises(ValueError, match="x: expected a floating-point tensor"):
+        mixer.step(torch.ones(2, D, dtype=torch.int32), state)
+    for empty in ((0, 5, D), (2, 0, D)):  # no rows, no steps
+        with pytest.raises(ValueError, match="x: expected at least one row and one step"):
+            mixer(torch.randn(*empty))
 
 
 def test_unknown_rule_lists_the_known_ones():

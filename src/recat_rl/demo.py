@@ -34,10 +34,11 @@ DEMO = StudyConfig(
     tasks=("count",),
     methods=("recat", "no_memory"),
     demos=40,
-    steps=1200,
+    steps=3000,
     decoder_steps=32,
     episodes=20,
     threads=1,
+    train_workers=2,
 )
 
 

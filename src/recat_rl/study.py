@@ -43,7 +43,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -115,6 +117,9 @@ class StudyConfig:
     threads: int | None = None
     """torch intra-op threads of this process (None: torch's default; the CPU profiles use 1: a
     tiny-preset step at load 3-5 on 2 cores took 0.40 s with 1 thread and 4.3 s with 2)"""
+    train_workers: int = 1
+    """methods of a task trained at once, each in its own process (with ``threads`` threads):
+    on 2 cores two 1-thread trainings side by side take the time of the longer one"""
 
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
@@ -193,6 +198,29 @@ def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
     )
 
 
+def _timed_train(cfg: StudyConfig, data: Path, run: Path, method: str) -> float:
+    """:func:`_train` in this process (``threads`` torch threads); returns its wall time."""
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    _train(cfg, data, run, method)
+    return time.perf_counter() - t0
+
+
+def _train_all(cfg: StudyConfig, data: Path, task_dir: Path) -> dict[str, float]:
+    """Train every method on ``data`` (``train_workers`` at once, each in a spawned process);
+    returns each training's wall time. Each run is seeded on its own, so where it ran does not
+    change its result."""
+    if cfg.train_workers < 1:
+        raise ValueError(f"train_workers: expected a positive int, got {cfg.train_workers}")
+    if cfg.train_workers == 1 or len(cfg.methods) == 1:
+        return {m: _timed_train(cfg, data, task_dir / m, m) for m in cfg.methods}
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(cfg.train_workers, mp_context=context) as pool:
+        futures = {m: pool.submit(_timed_train, cfg, data, task_dir / m, m) for m in cfg.methods}
+        return {m: f.result() for m, f in futures.items()}
+
+
 def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, Any]:
     info = run / "eval" / "eval_info.json"
     if info.exists():
@@ -235,11 +263,12 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
                 f"overlap the evaluation seeds {EVAL_SEED} .. {EVAL_SEED + cfg.episodes - 1}; "
                 "use a seed that keeps them apart"
             )
+        t0 = time.perf_counter()
+        for method, seconds in _train_all(cfg, data, out / task).items():
+            times[f"{task}/{method}/train_s"] = seconds
+        times[f"{task}/train_wall_s"] = time.perf_counter() - t0
         for method in cfg.methods:
             run = out / task / method
-            t0 = time.perf_counter()
-            _train(cfg, data, run, method)
-            times[f"{task}/{method}/train_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             per_method[method].append(_evaluate(cfg, task, run, method))
             times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
@@ -285,6 +314,7 @@ PROFILES: dict[str, StudyConfig] = {
         episodes=20,
         videos=0,
         threads=1,
+        train_workers=2,
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
     "full": StudyConfig(

@@ -31,6 +31,16 @@ def _as_tuple(key: StateKey) -> tuple[str, ...]:
     return key if isinstance(key, tuple) else (key,)
 
 
+def _check_input(x: torch.Tensor) -> None:
+    """Refuse what no rule computes: a non-float input, and an empty batch or sequence."""
+    if not x.is_floating_point():
+        raise ValueError(
+            f"x: expected a floating-point tensor (bf16, fp16, fp32, fp64), got {x.dtype}"
+        )
+    if x.numel() == 0:
+        raise ValueError(f"x: expected at least one row and one step, got shape {list(x.shape)}")
+
+
 class Mixer(nn.Module, abc.ABC):
     """Base class of the memory mixers; see the module docstring for the contract."""
 
@@ -107,6 +117,7 @@ class Mixer(nn.Module, abc.ABC):
         reset: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, TensorDict]:
         check_shape("x", x, (None, None, self.d_model), ("B", "T", "D"))
+        _check_input(x)
         B, T, _ = x.shape
         check_reset(reset, B, T)
         if state is None:
@@ -117,6 +128,7 @@ class Mixer(nn.Module, abc.ABC):
 
     def step(self, x: torch.Tensor, state: TensorDict) -> tuple[torch.Tensor, TensorDict]:
         check_shape("x", x, (None, self.d_model), ("B", "D"))
+        _check_input(x)
         self.check_state(state, x.shape[0])
         return self._step(x, state)
 
