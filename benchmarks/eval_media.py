@@ -34,7 +34,7 @@ from recat_rl.envs.count import CountEnv
 from recat_rl.envs.robot import HOME, MAX_WIDTH
 from recat_rl.evaluation.evaluate import evaluate
 from recat_rl.evaluation.media import Caption, annotate, write_video
-from recat_rl.training.imitation import PolicyConfig
+from recat_rl.modules.configuration import PolicyConfig
 
 
 def per_frame_ms(video_size: int, frames: int = 30) -> dict[str, float]:

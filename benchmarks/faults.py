@@ -56,7 +56,7 @@ from recat_rl.data.episodes import (
     read_manifest,
 )
 from recat_rl.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
-from recat_rl.training.imitation import EpisodeBatches
+from recat_rl.training.data import EpisodeBatches
 
 TASK = ["--task", "pick_place", "--image-size", "16", "--no-render-images", "--no-progress"]
 POLICY = ["--policy.preset", "tiny", "--policy.cameras", "--policy.decoder-steps", "4"]

@@ -60,8 +60,9 @@ def _worker(args: argparse.Namespace) -> dict:
     import recat_rl
     from recat_rl import keys
     from recat_rl.data.dataset import dataset_stats
+    from recat_rl.modules.configuration import PolicyConfig
     from recat_rl.training.config import TrainConfig
-    from recat_rl.training.imitation import EpisodeBatches, PolicyConfig
+    from recat_rl.training.data import EpisodeBatches
     from recat_rl.training.methods import method_config
     from recat_rl.training.trainer import Trainer
 

@@ -29,7 +29,7 @@ import torch
 
 from _common import RESULTS, write_results
 from recat_rl.nn import MIXERS, build_mixer, count_parameters
-from recat_rl.nn.selfcheck import DEFAULT_OPTIONS, median_time, rule_backends, step_loop
+from recat_rl.nn.mixers.selfcheck import DEFAULT_OPTIONS, median_time, rule_backends, step_loop
 
 D_MODEL = 256
 LONG_T = 16_384

@@ -49,9 +49,10 @@ from torchrl.modules import set_recurrent_mode
 
 from _common import write_results
 from recat_rl import keys
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.serving import PolicyClient
 from recat_rl.training.checkpoint import save_checkpoint
-from recat_rl.training.imitation import PolicyConfig, load_policy
+from recat_rl.training.imitation import load_policy
 
 PRESET, CAMERAS, SIZE, STATE_DIM = "small", ("side", "wrist"), 64, 8
 INSTRUCTIONS = [

@@ -5,6 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+import recat_rl.baselines  # noqa: F401  (registers the baselines, as training and the CLI do)
+
 
 def rel_rms(a: torch.Tensor, b: torch.Tensor) -> float:
     """Relative RMS error ``||a - b|| / ||b||`` (0 when both are 0)."""

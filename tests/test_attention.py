@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from conftest import step_loop, zero_rows
-from recat_rl.nn.attention import BidirectionalAttention, CausalAttention
+from recat_rl.nn.mixers.attention import BidirectionalAttention, CausalAttention
 from recat_rl.ops.causal_attention import (
     KVCache,
     causal_attention_chunked,

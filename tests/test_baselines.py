@@ -33,11 +33,11 @@ from torchrl.envs import TransformedEnv
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
+from recat_rl.baselines.history import ShortHistory
+from recat_rl.baselines.retrieval.memory import GatedRetrievalMemory
 from recat_rl.envs.torchrl_env import make_env
 from recat_rl.modules.action_queue import QUEUE_CHUNK, QUEUE_POSITION
-from recat_rl.modules.history import ShortHistory
-from recat_rl.modules.retrieval import GatedRetrievalMemory
-from recat_rl.training.imitation import PolicyConfig
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.training.methods import METHODS, method_config
 
 BASE = PolicyConfig(preset="tiny", cameras=("side",), image_size=32, decoder_steps=4)

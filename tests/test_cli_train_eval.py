@@ -107,7 +107,8 @@ def test_bad_input_exits_non_zero_and_overwrites_nothing(demos, tmp_path, capsys
 
 
 def test_policy_config_takes_what_the_dataset_has_and_refuses_what_it_lacks(demos):
-    from recat_rl.training.imitation import EpisodeBatches, PolicyConfig
+    from recat_rl.modules.configuration import PolicyConfig
+    from recat_rl.training.data import EpisodeBatches
 
     data = EpisodeBatches(demos, batch_size=1)
     resolved = PolicyConfig(preset="tiny", cameras=("wrist",)).for_data(data)

@@ -10,14 +10,14 @@ from tensordict import TensorDict
 
 from recat_rl.data.stats import compute_stats
 from recat_rl.data.stats import normalize as data_normalize
-from recat_rl.nn.decoder import CONDITIONINGS, PRESETS, FlowMatchingDecoder
-from recat_rl.nn.flow_matching import (
+from recat_rl.nn.decoder.flow_matching import (
     euler_sample,
     flow_matching_loss,
     interpolate,
     sample_tau,
     target_velocity,
 )
+from recat_rl.nn.decoder.transformer import CONDITIONINGS, PRESETS, FlowMatchingDecoder
 from recat_rl.nn.normalizer import ActionNormalizer
 
 D_A, K, Z_DIM, M_DIM = 3, 4, 16, 24

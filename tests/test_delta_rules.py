@@ -8,8 +8,8 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from recat_rl.nn.gated_deltanet import GatedDeltaNet
-from recat_rl.nn.gated_deltanet2 import GatedDeltaNet2
+from recat_rl.nn.mixers.gated_deltanet import GatedDeltaNet
+from recat_rl.nn.mixers.gated_deltanet2 import GatedDeltaNet2
 from recat_rl.ops.gated_delta_rule import gated_delta_rule_chunked, gated_delta_rule_step
 from recat_rl.ops.gated_delta_rule2 import gated_delta_rule2_chunked, gated_delta_rule2_step
 

@@ -11,13 +11,13 @@ from torchrl.collectors import Collector
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
+from recat_rl.baselines.diffusion_policy.decoder import DiffusionDecoder
+from recat_rl.baselines.diffusion_policy.policy import DiffusionPolicy
+from recat_rl.baselines.diffusion_policy.unet1d import ConditionalUnet1D
 from recat_rl.envs import make_env
 from recat_rl.evaluation.rollout import run_episodes
-from recat_rl.modules.diffusion_policy import DiffusionPolicy
 from recat_rl.modules.policy import chunk_targets
-from recat_rl.nn.diffusion import DiffusionDecoder
 from recat_rl.nn.film import FiLM
-from recat_rl.nn.unet1d import ConditionalUnet1D
 from recat_rl.training.checkpoint import load_checkpoint
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.trainer import Trainer

@@ -9,8 +9,8 @@ from tensordict import NonTensorStack, TensorDict
 
 from recat_rl import keys
 from recat_rl.modules.encoder import ObservationEncoder
-from recat_rl.nn.compressor import TokenCompressor
-from recat_rl.nn.frame_encoder import FrameEncoder
+from recat_rl.nn.encoder.compressor import TokenCompressor
+from recat_rl.nn.encoder.frame_encoder import FrameEncoder
 
 TINY = dict(
     width=32,

@@ -24,7 +24,7 @@ from recat_rl.envs.maniskill.experts import ManiSkillExpert
 from recat_rl.envs.maniskill.tasks import TASKS
 from recat_rl.evaluation.rollout import run_episodes
 from recat_rl.modules import ReCATPolicy
-from recat_rl.training.imitation import EpisodeBatches
+from recat_rl.training.data import EpisodeBatches
 
 SIZE = 32  # the tiny preset's image size
 RGB_CAMERAS = {"PickCube-v1": ("base_camera",), **{t: ("side", "wrist") for t in TASKS}}

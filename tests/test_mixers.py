@@ -1,4 +1,4 @@
-"""The mixer contract of ``recat_rl.nn.mixer.Mixer``, checked on every rule via ``build_mixer``."""
+"""The mixer contract of ``recat_rl.nn.mixers.base.Mixer``, checked on every rule via ``build_mixer``."""
 
 from __future__ import annotations
 
@@ -134,7 +134,7 @@ def test_state_accumulates_in_float32_for_low_precision_input():
 
 def test_selfcheck_runs_every_registered_rule(capsys):
     """``recat-rl rules`` (and benchmarks/memory_rules.py) cover every rule in MIXERS."""
-    from recat_rl.nn.selfcheck import DEFAULT_OPTIONS, main
+    from recat_rl.nn.mixers.selfcheck import DEFAULT_OPTIONS, main
 
     assert set(DEFAULT_OPTIONS) == set(MIXERS)
     assert main(["--d-model", "64", "--T", "20", "--threads", "1"]) == 0

@@ -17,7 +17,7 @@ from recat_rl.envs.torchrl_env import TaskEnvFactory
 from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import RecurrentMemory
 from recat_rl.modules.policy import ReCATPolicy, chunk_targets
-from recat_rl.nn.decoder import CONDITIONINGS, FlowMatchingDecoder
+from recat_rl.nn.decoder.transformer import CONDITIONINGS, FlowMatchingDecoder
 
 CAMS, STATE_DIM, ACTION_DIM, W = ("side", "wrist"), 8, 8, 64
 MEMORY_KEY = ("recat", "memory", "block0", "ssm")

@@ -17,9 +17,10 @@ from safetensors.torch import load_file
 
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.data.episodes import merged_storage
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint
 from recat_rl.training.config import TrainConfig
-from recat_rl.training.imitation import ImitationConfig, PolicyConfig, train
+from recat_rl.training.imitation import ImitationConfig, train
 from recat_rl.training.loggers import read_csv
 
 

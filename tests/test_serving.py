@@ -21,6 +21,7 @@ from websockets.sync.client import connect
 from recat_rl import keys
 from recat_rl.cli import main
 from recat_rl.envs import make_env
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.serving import (
     PolicyClient,
     ServerRefusedError,
@@ -34,7 +35,7 @@ from recat_rl.serving.remote_policy import RemotePolicy
 from recat_rl.serving.session import SessionStore
 from recat_rl.serving.stepper import SessionStepper
 from recat_rl.training.checkpoint import save_checkpoint
-from recat_rl.training.imitation import PolicyConfig, load_policy
+from recat_rl.training.imitation import load_policy
 
 TOKEN = "s3cret"
 SIZE = 32  # the tiny preset's cameras

@@ -14,8 +14,8 @@ import pytest
 
 from recat_rl.cli import main
 from recat_rl.data.collect import CollectConfig, collect
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.nn import build_mixer
-from recat_rl.training.imitation import PolicyConfig
 
 FAST = ["--policy.preset", "tiny", "--policy.cameras", "--policy.decoder-steps", "4"]
 STEPS = ["--train.batch-size", "2", "--train.warmup-steps", "1", "--train.log-every", "1"]

@@ -21,7 +21,7 @@ from pathlib import Path
 BUILT_IN = {
     "demo": "recat_rl.demo:bench",
     "table": "recat_rl.study:bench",
-    "rules": "recat_rl.nn.selfcheck:main",
+    "rules": "recat_rl.nn.mixers.selfcheck:main",
 }
 
 

@@ -37,7 +37,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("recat_rl.demo:main", "collect, train ReCAT and a memoryless policy, compare"),
     "figure": ("recat_rl.evaluation.figure:main", "draw the comparison figure of a table.json"),
     "bench": ("recat_rl.bench:main", "run a benchmark (demo, rules, or benchmarks/<name>.py)"),
-    "rules": ("recat_rl.nn.selfcheck:main", "check every memory update rule: chunked vs step"),
+    "rules": (
+        "recat_rl.nn.mixers.selfcheck:main",
+        "check every memory update rule: chunked vs step",
+    ),
     "serve": ("recat_rl.serving.cli:main", "serve a checkpoint to robots: one memory session each"),
 }
 

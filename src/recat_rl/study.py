@@ -4,7 +4,7 @@
 
 1. for every task, collect ``demos`` expert demonstrations once (``<out>/<task>/demos``);
 2. for every method (a name of :data:`recat_rl.training.methods.METHODS`: ReCAT, its
-   baselines and ablations as :class:`~recat_rl.training.imitation.PolicyConfig` overrides),
+   baselines and ablations as :class:`~recat_rl.modules.configuration.PolicyConfig` overrides),
    train one policy per task with the same recipe and seed (``<out>/<task>/<method>``; the
    paper trains one policy per task and configuration);
 3. evaluate it on ``episodes`` held-out starts (reset seeds ``EVAL_SEED + i``, see
@@ -61,9 +61,10 @@ from recat_rl.evaluation.report import (
     summary_table,
     write_study_media,
 )
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, write_json_atomic
 from recat_rl.training.config import TrainConfig
-from recat_rl.training.imitation import ImitationConfig, PolicyConfig, load_policy, train
+from recat_rl.training.imitation import ImitationConfig, load_policy, train
 from recat_rl.training.methods import method_config
 
 EVAL_SEED = 10_000

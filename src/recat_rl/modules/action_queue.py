@@ -18,7 +18,7 @@ from each session's own generator, so that a row's actions do not depend on the 
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from recat_rl.nn.decoder import FlowMatchingDecoder
+    >>> from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
     >>> from recat_rl.nn.normalizer import ActionNormalizer
     >>> dec = FlowMatchingDecoder.from_preset("small", action_dim=2, cond_dim=16)
     >>> norm = ActionNormalizer.from_stats({"mean": torch.zeros(2), "std": torch.ones(2)})
@@ -41,7 +41,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from recat_rl import keys
-from recat_rl.nn.decoder import FlowMatchingDecoder
+from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
 from recat_rl.nn.normalizer import ActionNormalizer
 
 QUEUE_CHUNK = (*keys.QUEUE, "chunk")

@@ -7,9 +7,9 @@ Per frame (the paper's "Current-Observation Encoding"):
 2. the instruction goes through the text backbone to tokens, projected to width ``D``:
    ``L [n_l, D]``; ``l_bar`` is their mean;
 3. each grid is compressed to ``n_global + (G / w)^2`` tokens by FiLM(``l_bar``)-modulated global
-   and local window queries (:class:`recat_rl.nn.compressor.TokenCompressor`), plus a learned
+   and local window queries (:class:`recat_rl.nn.encoder.compressor.TokenCompressor`), plus a learned
    per-camera embedding;
-4. the frame encoder (:class:`recat_rl.nn.frame_encoder.FrameEncoder`, hybrid Mamba-2 /
+4. the frame encoder (:class:`recat_rl.nn.encoder.frame_encoder.FrameEncoder`, hybrid Mamba-2 /
    bidirectional attention by default) runs over
    ``[instruction tokens, camera 1 tokens, ..., camera k tokens, proprio token]`` and reads out
    the last position, the proprioception token ``MLP(state)``: ``z_t = norm(h[-1])``.
@@ -22,7 +22,7 @@ token is last so that the causal mixers read it out after every other token.
 Batches: a ``[*B]`` or ``[*B, T]`` tensordict is folded into ``prod(batch_size)`` frames and
 encoded in one pass; nothing is carried from one frame to the next. The instruction tokens are
 the same for every frame of an instruction, so the frame encoder runs them once per distinct
-instruction (:meth:`~recat_rl.nn.frame_encoder.FrameEncoder.encode_shared`, exact).
+instruction (:meth:`~recat_rl.nn.encoder.frame_encoder.FrameEncoder.encode_shared`, exact).
 
 Backbones: built-in ones by default (trainable); pretrained ones from a local folder when
 ``EncoderConfig.vision`` / ``.text`` name one (frozen and LoRA-adapted by default, rank 16 / 8).
@@ -76,15 +76,15 @@ from torch.nn.utils.rnn import pad_sequence
 
 from recat_rl import keys
 from recat_rl.modules.observations import camera_frames, proprio_frames
-from recat_rl.nn.backbones import (
+from recat_rl.nn.encoder.backbones import (
     ByteTextEncoder,
     ConvPatchVision,
     PretrainedText,
     PretrainedVision,
 )
-from recat_rl.nn.compressor import TokenCompressor
-from recat_rl.nn.frame_encoder import FrameEncoder
-from recat_rl.nn.lora import add_lora, freeze
+from recat_rl.nn.encoder.compressor import TokenCompressor
+from recat_rl.nn.encoder.frame_encoder import FrameEncoder
+from recat_rl.nn.encoder.lora import add_lora, freeze
 
 
 @dataclass(frozen=True)
@@ -208,7 +208,7 @@ class ObservationEncoder(TensorDictModuleBase):
     ``in_keys``: one image key per camera (in ``config.cameras`` order), then the state key,
     then the instruction key (defaults from :mod:`recat_rl.keys`); ``out_keys``: ``[keys.Z]``.
     ``vision`` / ``text``: backbone objects following the protocols of
-    :mod:`recat_rl.nn.backbones`, used in place of the configured ones (frozen only where
+    :mod:`recat_rl.nn.encoder.backbones`, used in place of the configured ones (frozen only where
     ``config.freeze_*`` is True). See the module docstring for the architecture, the cache and
     the input checks.
     """

@@ -34,17 +34,17 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import ExcludeTransform
 
 from recat_rl import keys
-from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.memory_cell import MemoryCell
-from recat_rl.modules.retrieval import GatedRetrievalMemory
 from recat_rl.nn import count_parameters, match_width
-from recat_rl.nn.memory_stack import MemoryStack
+from recat_rl.nn.mixers.stack import MemoryStack
 
 PRESETS: dict[str, dict] = {
     "paper": dict(
@@ -162,32 +162,92 @@ class RecurrentMemory(MemoryCell):
         return ExcludeTransform(*self.cache_keys())
 
 
-MEMORY_KINDS = (
-    "recat",
-    "none",
-    "lstm",
-    "gru",
-    "attention_only",
-    "recurrent_only",
-    "short_history",
-    "gated_retrieval",
-)
+@dataclass(frozen=True)
+class MemoryKind:
+    """How :func:`build_memory` makes one memory kind.
+
+    ``build(preset, width, **options)`` returns the recurrent TensorDict module (or ``None``:
+    no memory); it receives only the ``options`` named in ``uses``. A swept option
+    (:data:`SWEPT_OPTIONS`) that a kind does not use must keep its default, so that a sweep
+    value is never silently ignored.
+    """
+
+    build: Callable[..., TensorDictModuleBase | None]
+    uses: frozenset[str] = frozenset()
 
 
-def build_memory(
-    kind: str,
-    preset: str,
-    width: int,
-    *,
-    rule: str = "mamba2",
-    num_blocks: int = 6,
-    d_state: int | None = None,
-    history_window: int = 8,
-    history_stride: int = 10,
-    retrieval_capacity: int = 32,
-    retrieval_every: int = 10,
-) -> RecurrentMemory | ShortHistory | GatedRetrievalMemory | None:
-    """The memory of each baseline of the paper's comparisons, one name each (``MEMORY_KINDS``).
+MEMORY_OPTIONS: dict[str, object] = {
+    "rule": "mamba2",
+    "num_blocks": 6,
+    "d_state": None,
+    "history_window": 8,
+    "history_stride": 10,
+    "retrieval_capacity": 32,
+    "retrieval_every": 10,
+}
+"""Every option of :func:`build_memory` with its default."""
+
+SWEPT_OPTIONS = ("rule", "num_blocks", "d_state")
+"""The options of the paper's memory sweeps: a kind that does not use one refuses a value other
+than its default (the window and store sizes of the baselines may be set for every kind)."""
+
+
+def stack_memory(rule: str | None, attention: bool) -> Callable[..., RecurrentMemory]:
+    """The builder of a :class:`RecurrentMemory` kind: ``num_blocks`` blocks of ``rule`` (the
+    ``rule`` option when ``None``), an FFN in block ``num_blocks // 2``, which is causal attention
+    when ``attention``; a fixed ``rule`` is built at the parameter count of the Mamba-2 block."""
+
+    def build(preset: str, width: int, *, num_blocks: int, d_state: int | None, **chosen):
+        middle = num_blocks // 2
+        return RecurrentMemory.from_preset(
+            preset,
+            rule=chosen.get("rule", rule),
+            attention_block=middle if attention else None,
+            num_blocks=num_blocks,
+            d_state=d_state,
+            ffn_blocks=(middle,),
+        )
+
+    return build
+
+
+MEMORY_KINDS: dict[str, MemoryKind] = {
+    "recat": MemoryKind(stack_memory(None, True), frozenset({"rule", "num_blocks", "d_state"})),
+    "recurrent_only": MemoryKind(
+        stack_memory(None, False), frozenset({"rule", "num_blocks", "d_state"})
+    ),
+    "attention_only": MemoryKind(
+        stack_memory("attention", False), frozenset({"num_blocks", "d_state"})
+    ),
+    "none": MemoryKind(lambda preset, width: None),
+}
+"""Every memory kind by name. Baselines add theirs with :func:`register_memory_kind`
+(``import recat_rl.baselines`` adds ``lstm``, ``gru``, ``short_history``, ``gated_retrieval``)."""
+
+
+def register_memory_kind(name: str, kind: MemoryKind) -> None:
+    """Make ``build_memory(name, ...)`` (and ``memory=name`` in a policy configuration) build
+    ``kind``. A taken name with another kind is a ``ValueError``; the same pair again a no-op.
+
+    Examples:
+        >>> register_memory_kind("none", MEMORY_KINDS["none"])  # already there
+        >>> register_memory_kind("recat", MEMORY_KINDS["none"])
+        Traceback (most recent call last):
+        ...
+        ValueError: name: memory kind 'recat' is taken; pick another name
+    """
+    unknown = sorted(kind.uses - set(MEMORY_OPTIONS))
+    if unknown:
+        raise ValueError(
+            f"uses: unknown options {unknown}; expected some of {list(MEMORY_OPTIONS)}"
+        )
+    if MEMORY_KINDS.get(name, kind) is not kind:
+        raise ValueError(f"name: memory kind {name!r} is taken; pick another name")
+    MEMORY_KINDS[name] = kind
+
+
+def build_memory(kind: str, preset: str, width: int, **options) -> TensorDictModuleBase | None:
+    """The memory of each method of the paper's comparisons, one name each (``MEMORY_KINDS``).
 
     Every :class:`RecurrentMemory` kind has ``num_blocks`` blocks of the preset's width and an
     FFN in block ``a = num_blocks // 2`` (the paper's block 4 of 6), where ``"recat"`` has its
@@ -197,54 +257,33 @@ def build_memory(
     * ``"recurrent_only"``: ``rule`` in every block (no attention);
     * ``"attention_only"``: causal attention in every block (the preset's attention options;
       not parameter-matched: an attention block is smaller than a Mamba-2 block);
-    * ``"lstm"`` / ``"gru"``: a one-layer LSTM / GRU in every block, each at the parameter count
-      of the Mamba-2 block it replaces. These are :class:`~recat_rl.nn.rnn.LSTMMixer` /
-      ``GRUMixer``, which wrap ``torch.nn.LSTM`` / ``torch.nn.GRU`` (the same cuDNN module that
-      TorchRL's :class:`~torchrl.modules.LSTMModule` wraps), not ``LSTMModule`` itself: the
-      stack needs the mixer contract. ``make_memory_cell("lstm", ...)`` gives TorchRL's own
-      module as a single cell;
-    * ``"short_history"``: :class:`ShortHistory` (``history_window`` frames at
-      ``history_stride``; no parameters), the decoder attends to the window;
-    * ``"gated_retrieval"``: :class:`GatedRetrievalMemory` (``retrieval_capacity`` slots,
-      written every ``retrieval_every`` steps);
-    * ``"none"``: ``None`` (the decoder sees only ``z``).
+    * ``"none"``: ``None`` (the decoder sees only ``z``);
+    * the baselines' kinds (:mod:`recat_rl.baselines`): ``"lstm"`` / ``"gru"`` stacks,
+      ``"short_history"`` and ``"gated_retrieval"``.
 
-    ``rule``, ``num_blocks`` and ``d_state`` apply to the stack kinds only; elsewhere the
-    defaults are required, so that a sweep value is never silently ignored.
+    ``options`` are those of ``MEMORY_OPTIONS``; each kind takes the ones its
+    :class:`MemoryKind` ``uses``; a swept one (``SWEPT_OPTIONS``) it does not use must keep
+    its default.
 
     Examples:
         >>> build_memory("recurrent_only", "tiny", 64, num_blocks=2).mixer.layers
         ('mamba2', 'mamba2')
-        >>> build_memory("short_history", "tiny", 64).out_keys[0]
-        ('recat', 'history', 'features')
+        >>> build_memory("none", "tiny", 64, d_state=32)
+        Traceback (most recent call last):
+        ...
+        ValueError: d_state: 32 has no effect on memory='none'; expected the default None
     """
     if kind not in MEMORY_KINDS:
         raise ValueError(f"memory: unknown kind {kind!r}; expected one of {list(MEMORY_KINDS)}")
-    stack = kind in ("recat", "recurrent_only", "attention_only", "lstm", "gru")
-    fixed = {"rule": (rule, "mamba2")} if kind not in ("recat", "recurrent_only") else {}
-    if not stack:
-        fixed |= {"num_blocks": (num_blocks, 6), "d_state": (d_state, None)}
-    for name, (value, default) in fixed.items():
-        if value != default:
+    unknown = sorted(set(options) - set(MEMORY_OPTIONS))
+    if unknown:
+        raise ValueError(f"options: unknown {unknown}; expected some of {list(MEMORY_OPTIONS)}")
+    spec = MEMORY_KINDS[kind]
+    chosen = {name: options.get(name, MEMORY_OPTIONS[name]) for name in spec.uses}
+    for name, value in options.items():
+        if name in SWEPT_OPTIONS and name not in spec.uses and value != MEMORY_OPTIONS[name]:
             raise ValueError(
                 f"{name}: {value!r} has no effect on memory={kind!r}; expected the default "
-                f"{default!r} (it applies to memory='recat' / 'recurrent_only')"
+                f"{MEMORY_OPTIONS[name]!r}"
             )
-    if kind == "none":
-        return None
-    if kind == "short_history":
-        return ShortHistory(width, history_window, history_stride)
-    if kind == "gated_retrieval":
-        heads = PRESETS[preset]["attention"]["num_heads"] if preset in PRESETS else 4
-        return GatedRetrievalMemory(width, retrieval_capacity, retrieval_every, num_heads=heads)
-    middle = num_blocks // 2
-    layout = {
-        "recat": dict(rule=rule, attention_block=middle),
-        "recurrent_only": dict(rule=rule, attention_block=None),
-        "attention_only": dict(rule="attention", attention_block=None),
-        "lstm": dict(rule="lstm", attention_block=None),
-        "gru": dict(rule="gru", attention_block=None),
-    }[kind]
-    return RecurrentMemory.from_preset(
-        preset, num_blocks=num_blocks, d_state=d_state, ffn_blocks=(middle,), **layout
-    )
+    return spec.build(preset, width, **chosen)

@@ -66,7 +66,7 @@ from torchrl.modules import recurrent_mode
 
 from recat_rl import keys
 from recat_rl.nn import build_mixer
-from recat_rl.nn.mixer import Mixer
+from recat_rl.nn.mixers.base import Mixer
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -88,7 +88,7 @@ def _place(rows: int, index: torch.Tensor, values: torch.Tensor) -> torch.Tensor
 
 
 class MemoryCell(TensorDictModuleBase):
-    """A mixer (``rule`` name or built :class:`~recat_rl.nn.mixer.Mixer`) as a recurrent module
+    """A mixer (``rule`` name or built :class:`~recat_rl.nn.mixers.base.Mixer`) as a recurrent module
     with ``GRUModule``'s contract (see the module docstring).
 
     Args:

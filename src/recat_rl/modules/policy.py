@@ -49,7 +49,7 @@ from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
 from recat_rl.modules.memory_cell import without_next_state
 from recat_rl.nn import parameter_counts
-from recat_rl.nn.decoder import FlowMatchingDecoder
+from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.ops._checks import segment_ids
 

@@ -1,7 +1,7 @@
 """Blocks: ``torch.nn.Module`` s on plain tensors (mixers, attention, norms, encoders, decoder).
 
 ``build_mixer(rule, d_model, **options)`` is the public way to make a memory mixer; every mixer
-follows the contract of :class:`recat_rl.nn.mixer.Mixer`. ``param_budget=`` picks the rule's
+follows the contract of :class:`recat_rl.nn.mixers.base.Mixer`. ``param_budget=`` picks the rule's
 width so that rules compare at matched parameter counts (the paper's protocol).
 
 Examples:
@@ -24,17 +24,36 @@ import math
 import torch
 from torch import nn
 
-from recat_rl.nn.mixer import Mixer
+from recat_rl.nn.mixers.base import Mixer
 
 MIXERS: dict[str, str] = {
-    "mamba2": "recat_rl.nn.mamba2:Mamba2",
-    "mamba3": "recat_rl.nn.mamba3:Mamba3",
-    "gated_deltanet": "recat_rl.nn.gated_deltanet:GatedDeltaNet",
-    "gated_deltanet2": "recat_rl.nn.gated_deltanet2:GatedDeltaNet2",
-    "attention": "recat_rl.nn.attention:CausalAttention",
-    "lstm": "recat_rl.nn.rnn:LSTMMixer",
-    "gru": "recat_rl.nn.rnn:GRUMixer",
+    "mamba2": "recat_rl.nn.mixers.mamba2:Mamba2",
+    "mamba3": "recat_rl.nn.mixers.mamba3:Mamba3",
+    "gated_deltanet": "recat_rl.nn.mixers.gated_deltanet:GatedDeltaNet",
+    "gated_deltanet2": "recat_rl.nn.mixers.gated_deltanet2:GatedDeltaNet2",
+    "attention": "recat_rl.nn.mixers.attention:CausalAttention",
 }
+"""Every memory mixer by rule name, as ``"module:Class"`` (imported on first use). Baselines add
+theirs with :func:`register_mixer` (``import recat_rl.baselines`` adds ``lstm`` and ``gru``)."""
+
+
+def register_mixer(rule: str, target: str) -> None:
+    """Make ``build_mixer(rule, ...)`` build ``target`` (``"package.module:Class"``, a
+    :class:`~recat_rl.nn.mixers.base.Mixer` subclass). Registering a taken name with another
+    target is a ``ValueError``; registering the same pair again is a no-op.
+
+    Examples:
+        >>> register_mixer("mamba2", "recat_rl.nn.mixers.mamba2:Mamba2")  # already there
+        >>> register_mixer("mamba2", "elsewhere:Other")
+        Traceback (most recent call last):
+        ...
+        ValueError: rule: 'mamba2' is taken by recat_rl.nn.mixers.mamba2:Mamba2; pick another name
+    """
+    if ":" not in target:
+        raise ValueError(f"target: expected 'package.module:Class', got {target!r}")
+    if MIXERS.get(rule, target) != target:
+        raise ValueError(f"rule: {rule!r} is taken by {MIXERS[rule]}; pick another name")
+    MIXERS[rule] = target
 
 
 def mixer_class(rule: str) -> type[Mixer]:
@@ -93,7 +112,8 @@ def _check_options(**options) -> None:
 
 def build_mixer(rule: str, d_model: int, *, param_budget: int | None = None, **options) -> Mixer:
     """Build the mixer for ``rule`` (``mamba2``, ``mamba3``, ``gated_deltanet``,
-    ``gated_deltanet2``, ``attention``, and ``lstm`` / ``gru`` for comparison); with ``param_budget``, at a matched parameter count.
+    ``gated_deltanet2``, ``attention``, and any registered by :func:`register_mixer`, such as the
+    baselines' ``lstm`` / ``gru``); with ``param_budget``, at a matched parameter count.
 
     ``d_model``, ``param_budget`` and every int option (``d_state``, ``num_heads`` ...) must be
     positive, every float option positive and finite: ``d_state=0`` is a ``ValueError``, not a
@@ -104,4 +124,12 @@ def build_mixer(rule: str, d_model: int, *, param_budget: int | None = None, **o
     return mixer_class(rule)(d_model, **options)
 
 
-__all__ = ["MIXERS", "Mixer", "build_mixer", "count_parameters", "match_width", "mixer_class"]
+__all__ = [
+    "MIXERS",
+    "Mixer",
+    "build_mixer",
+    "count_parameters",
+    "match_width",
+    "mixer_class",
+    "register_mixer",
+]

@@ -40,7 +40,7 @@ import sys
 
 import torch
 
-from recat_rl.training.imitation import PolicyConfig
+from recat_rl.modules.configuration import PolicyConfig
 
 METHODS: dict[str, dict] = {
     "recat": {},

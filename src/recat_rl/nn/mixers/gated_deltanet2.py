@@ -1,7 +1,7 @@
 """Gated DeltaNet-2 mixer (Hatamizadeh et al. 2026, "Decoupling Erase and Write").
 
 The layer as published (NVlabs' reference, also flash-linear-attention's ``GatedDeltaNet2``): the
-Gated DeltaNet skeleton (:mod:`recat_rl.nn.gated_deltanet`: q/k/v projections with short convs
+Gated DeltaNet skeleton (:mod:`recat_rl.nn.mixers.gated_deltanet`: q/k/v projections with short convs
 and SiLU, L2-normalized q/k, per-head RMSNorm with an output gate, out projection), with
 channel-wise gates in place of the scalar ``alpha`` and ``beta``::
 
@@ -35,14 +35,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from recat_rl.nn.gated_deltanet import DeltaMixerBase, decay_init
+from recat_rl.nn.mixers.gated_deltanet import DeltaMixerBase, decay_init
 from recat_rl.ops.gated_delta_rule import compute_dtype
 from recat_rl.ops.gated_delta_rule2 import gated_delta_rule2_chunked, gated_delta_rule2_step
 
 
 class GatedDeltaNet2(DeltaMixerBase):
     """Gated DeltaNet-2 mixer; see the module docstring. Same options as
-    :class:`~recat_rl.nn.gated_deltanet.GatedDeltaNet`."""
+    :class:`~recat_rl.nn.mixers.gated_deltanet.GatedDeltaNet`."""
 
     rule = "gated_deltanet2"
     chunked_kernel = staticmethod(gated_delta_rule2_chunked)

@@ -24,9 +24,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from recat_rl.nn.conv import ShortConv
-from recat_rl.nn.mixer import Mixer, StateShapes
-from recat_rl.nn.norm import GatedRMSNorm
+from recat_rl.nn.mixers.base import Mixer, StateShapes
+from recat_rl.nn.mixers.conv import ShortConv
+from recat_rl.nn.mixers.norm import GatedRMSNorm
 from recat_rl.ops.ssd import ssd_chunked
 
 

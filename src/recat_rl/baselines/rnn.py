@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from recat_rl.nn.mixer import Mixer, StateShapes
+from recat_rl.nn.mixers.base import Mixer, StateShapes
 
 
 class _RNNMixer(Mixer):

@@ -5,7 +5,7 @@ and a conditioning vector ``c [B, cond_dim]`` (the observation features). Convol
 the K time steps of the chunk with the action dimensions as channels.
 
 - step embedding: ``e = MLP(sinusoid(s))`` of the step as a fraction of the schedule,
-  ``s = t / T_train in [0, 1)`` (:class:`recat_rl.nn.decoder.TauEmbedding`, width
+  ``s = t / T_train in [0, 1)`` (:class:`recat_rl.nn.decoder.transformer.TauEmbedding`, width
   ``step_dim``); the conditioning of every block is ``g = Mish([e, c])``;
 - ``Conv1dBlock``: ``Mish(GroupNorm(Conv1d_k(x)))`` (``k = kernel_size``, same padding);
 - ``ResidualBlock``: ``h = FiLM_g(Conv1dBlock(x))``, ``y = Conv1dBlock(h) + skip(x)``, where
@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from recat_rl.nn.decoder import TauEmbedding
+from recat_rl.nn.decoder.transformer import TauEmbedding
 from recat_rl.nn.film import FiLM
 from recat_rl.ops._checks import check_shape
 

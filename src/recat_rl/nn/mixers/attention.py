@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from recat_rl.nn.mixer import Mixer, StateShapes
+from recat_rl.nn.mixers.base import Mixer, StateShapes
 from recat_rl.ops._checks import check_shape
 from recat_rl.ops.causal_attention import KVCache, causal_attention_chunked, causal_attention_step
 

@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from recat_rl.nn import build_mixer
-from recat_rl.nn.attention import BidirectionalAttention
+from recat_rl.nn.mixers.attention import BidirectionalAttention
 from recat_rl.ops._checks import check_shape
 
 BIDIRECTIONAL = "bidirectional"

@@ -1,7 +1,7 @@
 """Flow-matching action decoder: a Transformer over the K action tokens of a chunk.
 
 The velocity field ``v(X_tau, tau; z, m) -> [B, K, d_a]`` of the paper's "Observation and memory
-conditioned Action Generation" (flow convention in :mod:`recat_rl.nn.flow_matching`):
+conditioned Action Generation" (flow convention in :mod:`recat_rl.nn.decoder.flow_matching`):
 
 - tokens: ``h_0 = W_in X_tau + P`` (input projection of the noisy chunk, learned positions ``P``);
 - flow time: ``c = MLP(sinusoid(tau))`` with frequencies geometric in ``[1, 1000]`` rad per unit
@@ -61,7 +61,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from recat_rl.nn import parameter_counts
-from recat_rl.nn.flow_matching import (
+from recat_rl.nn.decoder.flow_matching import (
     TAU_DISTRIBUTIONS,
     euler_sample,
     flow_matching_loss,
@@ -428,7 +428,7 @@ class FlowMatchingDecoder(nn.Module):
         per-sample memory-drop mask. ``pad_mask [B, K]`` bool marks steps past the episode end:
         their actions are replaced by 0 before interpolating (so their values, even NaN, cannot
         reach the loss through the attention either) and excluded from the mean (see
-        :func:`~recat_rl.nn.flow_matching.flow_matching_loss`; all-padded gives 0).
+        :func:`~recat_rl.nn.decoder.flow_matching.flow_matching_loss`; all-padded gives 0).
         """
         self._check_chunk("actions", actions)
         B = actions.shape[0]

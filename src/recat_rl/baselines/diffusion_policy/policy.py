@@ -4,12 +4,12 @@ Structure (a :class:`~tensordict.nn.TensorDictSequential`, the interface of
 :class:`~recat_rl.modules.policy.ReCATPolicy`, so that imitation and evaluation take it as is):
 
 1. ``encoder`` (:class:`DPObservationEncoder`): each camera image through its own ResNet-18-style
-   encoder trained from scratch (:class:`recat_rl.nn.resnet.ResNet18`, GroupNorm), the
+   encoder trained from scratch (:class:`recat_rl.baselines.diffusion_policy.resnet.ResNet18`, GroupNorm), the
    proprioception through an MLP, concatenated: ``z_t = [f_1(I_1), ..., f_c(I_c), g(s_t)]``
    (written to ``("recat", "z")``). The paper's DP is conditioned on the images and the
    proprioception only ("conditioned on the current right- and wrist-view images and
    proprioception"): the language instruction is not read.
-2. DP-H only, ``history`` (:class:`~recat_rl.modules.history.ShortHistory`): the features of
+2. DP-H only, ``history`` (:class:`~recat_rl.baselines.history.ShortHistory`): the features of
    the last ``W = 8`` frames at stride ``s = 10``, ``z_{t-(W-1)s}, ..., z_{t-s}, z_t`` (zeros for
    the slots before the episode start), kept as TorchRL recurrent state; the paper's DP-H
    ("the last eight observations (stride 10), encoded by a shared trainable ResNet-18"): every
@@ -69,13 +69,13 @@ from torch import nn
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
+from recat_rl.baselines.diffusion_policy.decoder import DiffusionDecoder, preset_options
+from recat_rl.baselines.diffusion_policy.resnet import ResNet18
+from recat_rl.baselines.history import ShortHistory
 from recat_rl.modules.action_queue import ChunkedActionQueue
-from recat_rl.modules.history import ShortHistory
 from recat_rl.modules.observations import camera_frames, proprio_frames
 from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, loss_steps
-from recat_rl.nn.diffusion import DiffusionDecoder, preset_options
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
-from recat_rl.nn.resnet import ResNet18
 
 # keyword arguments of DPObservationEncoder / DiffusionDecoder per preset
 ENCODER_PRESETS: dict[str, dict] = {

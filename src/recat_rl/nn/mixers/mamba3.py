@@ -41,8 +41,8 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from recat_rl.nn.mamba2 import head_multiples, init_dt_bias, inner_width
-from recat_rl.nn.mixer import Mixer, StateShapes
+from recat_rl.nn.mixers.base import Mixer, StateShapes
+from recat_rl.nn.mixers.mamba2 import head_multiples, init_dt_bias, inner_width
 from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
 from recat_rl.ops.precision import compute_dtype
 

@@ -21,7 +21,7 @@ import torch
 import tyro
 
 from recat_rl.nn import MIXERS, build_mixer, count_parameters
-from recat_rl.nn.mixer import Mixer
+from recat_rl.nn.mixers.base import Mixer
 from recat_rl.ops.backends import backend_report
 
 #: per-rule options at d_model=256 used by the self-check and the benchmark

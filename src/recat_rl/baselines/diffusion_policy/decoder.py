@@ -1,6 +1,6 @@
 """``DiffusionDecoder``: DDPM training and DDIM sampling of action chunks through ``diffusers``'
 schedulers, with a FiLM-conditioned 1-D temporal U-Net denoiser (Chi et al.'s Diffusion Policy
-head; the policy around it is :mod:`recat_rl.modules.diffusion_policy`).
+head; the policy around it is :mod:`recat_rl.baselines.diffusion_policy.policy`).
 
 Training noise and targets come from a ``DDPMScheduler`` (``T_train = 100`` steps,
 ``squaredcos_cap_v2`` betas, epsilon prediction): ``X_t = sqrt(abar_t) A + sqrt(1 - abar_t) eps``
@@ -23,9 +23,9 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
+from recat_rl.baselines.diffusion_policy.unet1d import ConditionalUnet1D
 from recat_rl.nn import parameter_counts
-from recat_rl.nn.flow_matching import flow_matching_loss
-from recat_rl.nn.unet1d import ConditionalUnet1D
+from recat_rl.nn.decoder.flow_matching import flow_matching_loss
 from recat_rl.ops._checks import check_shape
 
 PREDICTIONS = ("epsilon", "sample")
@@ -47,9 +47,9 @@ def preset_options(presets: Mapping[str, dict], name: str) -> dict:
 
 class DiffusionDecoder(nn.Module):
     """DDPM loss and DDIM sampler of a normalized chunk ``[B, K, d_a]`` given ``z [B, cond_dim]``,
-    with a :class:`~recat_rl.nn.unet1d.ConditionalUnet1D` denoiser (see the module docstring).
+    with a :class:`~recat_rl.baselines.diffusion_policy.unet1d.ConditionalUnet1D` denoiser (see the module docstring).
 
-    The sampling interface is :class:`~recat_rl.nn.decoder.FlowMatchingDecoder`'s
+    The sampling interface is :class:`~recat_rl.nn.decoder.transformer.FlowMatchingDecoder`'s
     (``horizon``, ``action_dim``, ``sample(z, m, num_steps, generator)``), which is what
     :class:`~recat_rl.modules.action_queue.ChunkedActionQueue` calls; ``num_steps`` counts DDIM steps. ``z`` is
     ``[B, cond_dim]`` or a window ``[B, n, D]`` with ``n * D = cond_dim``, flattened (DP-H). DP

@@ -6,7 +6,7 @@ For block ``i`` with mixer ``f_i`` (any rule of :func:`recat_rl.nn.build_mixer`)
     x <- x + FFN_i(RMSNorm(x))          (only in blocks with an FFN)
     m  = RMSNorm(x)                     (the readout: normalised output of the last block)
 
-The stack itself follows the :class:`~recat_rl.nn.mixer.Mixer` contract; its state nests each
+The stack itself follows the :class:`~recat_rl.nn.mixers.base.Mixer` contract; its state nests each
 block's state under ``"block<i>"``. The paper's default is :meth:`MemoryStack.paper`-like
 ``layers=("mamba2",)*3 + ("attention",) + ("mamba2",)*2`` with an FFN only in the attention
 block, width 768 and ``d_state=128``.
@@ -30,7 +30,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from recat_rl.nn import build_mixer
-from recat_rl.nn.mixer import Mixer, StateShapes
+from recat_rl.nn.mixers.base import Mixer, StateShapes
 
 
 class FeedForward(nn.Module):

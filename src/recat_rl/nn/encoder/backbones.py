@@ -40,7 +40,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import nn
 
-from recat_rl.nn.attention import BidirectionalAttention
+from recat_rl.nn.mixers.attention import BidirectionalAttention
 from recat_rl.ops._checks import check_shape
 
 

@@ -3,7 +3,7 @@
 The gated retrieval baseline (Gated Memory Policy, Gao et al. 2026), as a TorchRL recurrent
 module that drops into :class:`~recat_rl.modules.policy.ReCATPolicy` in place of the memory:
 it reads ``("recat", "z")`` and writes ``("recat", "m") = g_t * retrieve(z_t, store_t)`` (the
-equations are in :mod:`recat_rl.nn.retrieval`) and the gate ``("recat", "retrieval", "gate")``.
+equations are in :mod:`recat_rl.baselines.retrieval.attention`) and the gate ``("recat", "retrieval", "gate")``.
 
 The store: every ``write_every``-th step of an episode (episode steps 0, w, 2w, ...) ``z`` is
 written after the read, into a FIFO of ``capacity`` slots (the oldest entry is overwritten), so
@@ -40,12 +40,12 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from recat_rl import keys
-from recat_rl.modules.history import EpisodeState, episode_steps, gather_steps
-from recat_rl.nn.retrieval import GatedRetrieval
+from recat_rl.baselines.history import EpisodeState, episode_steps, gather_steps
+from recat_rl.baselines.retrieval.attention import GatedRetrieval
 
 
 class GatedRetrievalMemory(EpisodeState):
-    """Store of past features + :class:`~recat_rl.nn.retrieval.GatedRetrieval` (module
+    """Store of past features + :class:`~recat_rl.baselines.retrieval.attention.GatedRetrieval` (module
     docstring).
 
     Args:
