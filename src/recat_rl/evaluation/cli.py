@@ -13,8 +13,9 @@ from pathlib import Path
 
 import tyro
 
+import recat_rl.baselines  # noqa: F401  (registers the baselines' families: their folders load)
 from recat_rl.evaluation.evaluate import evaluate
-from recat_rl.training.imitation import load_policy
+from recat_rl.modules.policy import ChunkedPolicy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,7 +23,7 @@ class EvalConfig:
     """Evaluate a checkpoint."""
 
     checkpoint: str
-    """a run folder (its latest checkpoint) or a checkpoint step folder"""
+    """a run folder (its latest checkpoint), a checkpoint step folder or a save_pretrained one"""
     tasks: tuple[str, ...] = ("count",)
     """tasks to evaluate on"""
     episodes: int = 20
@@ -47,7 +48,7 @@ class EvalConfig:
 
 
 def run(config: EvalConfig) -> dict:
-    policy = load_policy(config.checkpoint, ema=config.ema)
+    policy = ChunkedPolicy.from_pretrained(config.checkpoint, ema=config.ema)
     out = Path(config.out) if config.out else _run_dir(Path(config.checkpoint)) / "eval"
     return evaluate(
         policy,

@@ -35,7 +35,10 @@ Examples:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TypeVar
 
 import torch
 from tensordict import TensorDictBase
@@ -48,6 +51,7 @@ from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
 from recat_rl.modules.memory_cell import without_next_state
+from recat_rl.modules.pretrained import load_pretrained, save_pretrained
 from recat_rl.nn import parameter_counts
 from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
@@ -111,6 +115,9 @@ def loss_steps(
     return scores.topk(decoder_steps, dim=1).indices
 
 
+P = TypeVar("P", bound="ChunkedPolicy")
+
+
 class ChunkedPolicy(TensorDictSequential):
     """What every chunked imitation policy here shares (``ReCATPolicy``, ``DiffusionPolicy``):
     a sequence of TensorDict modules ending in a :class:`ChunkedActionQueue` (``self.queue``),
@@ -146,6 +153,29 @@ class ChunkedPolicy(TensorDictSequential):
                 if hasattr(m, "make_tensordict_primer")
             ]
         )
+
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write ``config.json`` (``self.config.to_dict()``) and ``model.safetensors`` to
+        ``directory`` atomically (:func:`recat_rl.modules.pretrained.save_pretrained`); return it.
+        """
+        return save_pretrained(self, directory)
+
+    @classmethod
+    def from_pretrained(cls: type[P], path: str | os.PathLike, *, ema: bool = False) -> P:
+        """The policy saved at ``path`` (a pretrained folder or a training run folder), rebuilt
+        from its ``config.json`` and loaded with its weights (``ema``: the EMA weights when the
+        folder has them), in eval mode; a folder of another family than ``cls`` is an error
+        (:func:`recat_rl.modules.pretrained.load_pretrained`).
+
+        Examples:
+            >>> import tempfile
+            >>> from recat_rl.modules.configuration import PolicyConfig
+            >>> policy = PolicyConfig(preset="tiny").build()
+            >>> folder = policy.save_pretrained(tempfile.mkdtemp() + "/policy")
+            >>> type(ChunkedPolicy.from_pretrained(folder)).__name__
+            'ReCATPolicy'
+        """
+        return load_pretrained(path, cls, ema=ema)
 
 
 class ReCATPolicy(ChunkedPolicy):

@@ -24,10 +24,10 @@ import sys
 import torch
 import tyro
 
+import recat_rl.baselines  # noqa: F401  (registers the baselines' families: their folders load)
+from recat_rl.modules.policy import ChunkedPolicy
 from recat_rl.serving import protocol
 from recat_rl.serving.server import PolicyServer, is_loopback
-from recat_rl.training.checkpoint import CheckpointError
-from recat_rl.training.imitation import load_policy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +35,7 @@ class ServeConfig:
     """Serve a checkpoint."""
 
     checkpoint: str
-    """a run folder (its latest checkpoint) or a checkpoint step folder"""
+    """a run folder (its latest checkpoint), a checkpoint step folder or a save_pretrained one"""
     host: str = "127.0.0.1"
     """address to bind (anything but localhost requires a token)"""
     port: int = 8000
@@ -66,7 +66,8 @@ def run(config: ServeConfig) -> None:
         )
     if config.threads is not None:
         torch.set_num_threads(config.threads)
-    policy = load_policy(config.checkpoint, ema=config.ema).to(torch.device(config.device))
+    policy = ChunkedPolicy.from_pretrained(config.checkpoint, ema=config.ema)
+    policy = policy.to(torch.device(config.device))
     server = PolicyServer(
         policy,
         host=config.host,
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     config = tyro.cli(ServeConfig, args=argv, prog="recat-rl serve", description=__doc__)
     try:
         run(config)
-    except (ValueError, FileNotFoundError, CheckpointError, OSError) as err:
+    except (ValueError, FileNotFoundError, OSError) as err:  # CheckpointError is a ValueError
         print(f"recat-rl serve: {err}", file=sys.stderr)
         return 2
     return 0

@@ -1,14 +1,21 @@
-"""Training checkpoints on disk, written atomically, loaded with checks.
+"""Training checkpoints on disk: a pretrained folder with the trainer's state on top, written
+atomically, loaded with checks.
 
 Layout of a run folder ``RUN``::
 
-    RUN/checkpoints/step_<N>/model.safetensors   the model's state dict (safetensors)
+    RUN/checkpoints/step_<N>/config.json         the model config (rebuilds the model)   } a pretrained
+    RUN/checkpoints/step_<N>/model.safetensors   the model's state dict (safetensors)    } folder
     RUN/checkpoints/step_<N>/ema.safetensors     the EMA weights, same keys (when EMA is on)
-    RUN/checkpoints/step_<N>/extra.safetensors   caller tensors, e.g. normalization stats (opt.)
-    RUN/checkpoints/step_<N>/config.json         the model config (rebuilds the model)
+    RUN/checkpoints/step_<N>/extra.safetensors   caller tensors (optional)
     RUN/checkpoints/step_<N>/train_config.json   the resolved ``TrainConfig``
     RUN/checkpoints/step_<N>/trainer_state.pt    step, optimizer, scheduler, RNG states, ...
     RUN/checkpoints/latest                       text file: the name of the newest step folder
+
+``config.json`` and ``model.safetensors`` are written by the pretrained folder's own writer
+(:func:`recat_rl.modules.pretrained.write_pretrained`; tied tensors stored once), so a step
+folder of a policy run loads with ``ChunkedPolicy.from_pretrained(step_folder)`` (or of the run
+folder: its latest step; ``ema=True`` for the EMA weights). Folders written before (tied tensors
+stored as copies under every name) load the same way.
 
 Crash safety: a checkpoint is written into ``checkpoints/.tmp-step_<N>``, each file flushed
 and fsynced, then the folder is renamed to ``step_<N>`` (``os.replace``, atomic on POSIX), and
@@ -34,7 +41,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from collections.abc import Callable, Mapping
@@ -42,31 +48,38 @@ from pathlib import Path
 from typing import NamedTuple
 
 import torch
-from safetensors.torch import load_file, save_file
 
-from recat_rl.data.episodes import write_json_atomic  # re-exported: the one atomic JSON writer
+from recat_rl.data.episodes import write_json_atomic, write_text_atomic  # the atomic writers
+from recat_rl.modules.pretrained import (  # re-exported: the format's names and its error
+    CHECKPOINTS,
+    CONFIG,
+    LATEST,
+    CheckpointError,
+    find_pretrained,
+    fsync,
+    latest_checkpoint,
+    read_json,
+    read_weights,
+    save_weights,
+    write_pretrained,
+)
+from recat_rl.modules.pretrained import EMA_WEIGHTS as EMA
+from recat_rl.modules.pretrained import STEP_PREFIX as PREFIX
+from recat_rl.modules.pretrained import WEIGHTS as MODEL
 
-CHECKPOINTS = "checkpoints"
-LATEST = "latest"
-MODEL = "model.safetensors"
-EMA = "ema.safetensors"
 EXTRA = "extra.safetensors"
-CONFIG = "config.json"
 TRAIN_CONFIG = "train_config.json"
 STATE = "trainer_state.pt"
-PREFIX = "step_"
 TMP = ".tmp-"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint is missing, incomplete or corrupt; the message names the path."""
 
 
 class Checkpoint(NamedTuple):
     """What ``load_checkpoint`` returns.
 
+    ``state_dict`` holds the tensors of ``model.safetensors`` (a tensor tied under several names
+    is there once: load it with :func:`recat_rl.modules.pretrained.load_weights`).
     ``trainer_state`` is the saved ``trainer_state.pt`` dict (the caller's entries, ``"step"``,
-    ``"ema_on"``, ``"extra_on"``) plus ``"ema"`` (the EMA state dict
+    ``"ema_on"``, ``"extra_on"``) plus ``"ema"`` (the tensors of ``ema.safetensors``
     or ``None``), ``"extra_state"`` (dict of tensors or ``None``), ``"train_config"`` (dict)
     and ``"path"`` (the step folder).
     """
@@ -74,35 +87,6 @@ class Checkpoint(NamedTuple):
     state_dict: dict[str, torch.Tensor]
     config: dict
     trainer_state: dict
-
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb+") as f:
-        os.fsync(f.fileno())
-
-
-def _safetensors_dict(tensors: Mapping[str, torch.Tensor], name: str) -> dict[str, torch.Tensor]:
-    """Contiguous CPU tensors; tensors sharing storage (tied weights) are stored as copies."""
-    out = {}
-    seen = set()
-    for key, value in tensors.items():
-        if not isinstance(value, torch.Tensor):
-            raise ValueError(f"{name}[{key!r}]: expected a tensor, got {type(value).__name__}")
-        value = value.detach().cpu().contiguous()
-        ptr = value.untyped_storage().data_ptr()
-        if ptr in seen:
-            value = value.clone()
-        seen.add(ptr)
-        out[key] = value
-    return out
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
@@ -122,21 +106,6 @@ def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
         return []
     folders = [p for p in root.iterdir() if p.is_dir() and _step_of(p) is not None]
     return sorted(folders, key=_step_of)
-
-
-def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The step folder named by ``run_dir/checkpoints/latest``; ``None`` if there is none yet.
-
-    A ``latest`` file that names a folder that does not exist raises :class:`CheckpointError`.
-    """
-    latest = Path(run_dir) / CHECKPOINTS / LATEST
-    if not latest.is_file():
-        return None
-    name = latest.read_text().strip()
-    folder = latest.parent / name
-    if _step_of(folder) is None or not folder.is_dir():
-        raise CheckpointError(f"{latest}: names {name!r}, which is not a checkpoint folder")
-    return folder
 
 
 def remove_partial(run_dir: str | os.PathLike) -> list[str]:
@@ -188,18 +157,15 @@ def save_checkpoint(
         "ema_on": ema_state is not None,
         "extra_on": extra_state is not None,
     }
-    save_file(_safetensors_dict(model_state, "model_state"), tmp / MODEL)
+    write_pretrained(tmp, model_config, model_state)
     if ema_state is not None:
-        save_file(_safetensors_dict(ema_state, "ema_state"), tmp / EMA)
+        save_weights(ema_state, tmp / EMA)
     if extra_state is not None:
-        save_file(_safetensors_dict(extra_state, "extra_state"), tmp / EXTRA)
+        save_weights(extra_state, tmp / EXTRA)
     torch.save(trainer_state, tmp / STATE)
-    for name in (MODEL, EMA, EXTRA, STATE):
-        if (tmp / name).exists():
-            _fsync_file(tmp / name)
-    write_json_atomic(tmp / CONFIG, model_config)
+    fsync(tmp / STATE)
     write_json_atomic(tmp / TRAIN_CONFIG, train_config)
-    _fsync_dir(tmp)
+    fsync(tmp)
     if before_publish is not None:
         before_publish(tmp)
     if final.exists():  # renamed in by a run that crashed before updating `latest`
@@ -207,39 +173,12 @@ def save_checkpoint(
         os.replace(final, stale)
         shutil.rmtree(stale)
     os.replace(tmp, final)
-    _fsync_dir(root)
-    latest = root / LATEST
-    tmp_latest = root / f"{TMP}{LATEST}"
-    with open(tmp_latest, "w") as f:
-        f.write(final.name + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp_latest, latest)
-    _fsync_dir(root)
+    fsync(root)
+    write_text_atomic(root / LATEST, final.name + "\n")
     for old in list_checkpoints(run_dir)[:-keep_last]:
         if old != final:
             shutil.rmtree(old)
     return final
-
-
-def _resolve(path: Path) -> Path:
-    """The step folder meant by ``path``: itself, or the latest one of a run folder."""
-    if (path / MODEL).exists() or _step_of(path) is not None:
-        return path
-    run_dir = path.parent if path.name == CHECKPOINTS else path
-    if (run_dir / CHECKPOINTS).is_dir():
-        folder = latest_checkpoint(run_dir)
-        if folder is None:
-            raise CheckpointError(
-                f"{run_dir / CHECKPOINTS / LATEST}: missing (no checkpoint was completed)"
-            )
-        return folder
-    if not path.exists():
-        raise CheckpointError(f"{path}: does not exist")
-    raise CheckpointError(
-        f"{path}: not a checkpoint (expected a step folder holding {MODEL}, "
-        f"or a run folder holding {CHECKPOINTS}/{LATEST})"
-    )
 
 
 def _require(path: Path) -> Path:
@@ -248,34 +187,16 @@ def _require(path: Path) -> Path:
     return path
 
 
-def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
-    _require(path)
-    try:
-        return load_file(path)
-    except Exception as err:
-        raise CheckpointError(f"{path}: not a readable safetensors file ({err})") from err
-
-
-def _load_json(path: Path) -> object:
-    try:
-        with open(_require(path)) as f:
-            return json.load(f)
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{path}: invalid JSON ({err})") from err
-
-
 def load_checkpoint(path_or_run_dir: str | os.PathLike) -> Checkpoint:
     """Load a step folder, or the latest checkpoint of a run folder, checking every file.
 
     Returns ``(state_dict, config, trainer_state)`` (:class:`Checkpoint`); raises
     :class:`CheckpointError` naming the file that is missing or corrupt.
     """
-    folder = _resolve(Path(path_or_run_dir))
-    if not folder.is_dir():
-        raise CheckpointError(f"{folder}: checkpoint folder does not exist")
-    state_dict = _load_tensors(folder / MODEL)
-    config = _load_json(folder / CONFIG)
-    train_config = _load_json(folder / TRAIN_CONFIG)
+    folder = find_pretrained(path_or_run_dir)
+    state_dict = read_weights(folder / MODEL)
+    config = read_json(folder / CONFIG)
+    train_config = read_json(folder / TRAIN_CONFIG)
     state_path = _require(folder / STATE)
     try:
         trainer_state = torch.load(state_path, map_location="cpu", weights_only=True)
@@ -287,9 +208,9 @@ def load_checkpoint(path_or_run_dir: str | os.PathLike) -> Checkpoint:
         raise CheckpointError(
             f"{state_path}: holds step {trainer_state['step']}, but the folder is {folder.name}"
         )
-    trainer_state["ema"] = _load_tensors(folder / EMA) if trainer_state.get("ema_on") else None
+    trainer_state["ema"] = read_weights(folder / EMA) if trainer_state.get("ema_on") else None
     has_extra = trainer_state.get("extra_on")
-    trainer_state["extra_state"] = _load_tensors(folder / EXTRA) if has_extra else None
+    trainer_state["extra_state"] = read_weights(folder / EXTRA) if has_extra else None
     trainer_state["train_config"] = train_config
     trainer_state["path"] = str(folder)
     return Checkpoint(state_dict, config, trainer_state)

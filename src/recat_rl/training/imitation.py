@@ -4,8 +4,8 @@
 * :class:`~recat_rl.modules.configuration.PolicyConfig` rebuilds a policy; it is saved as the
   checkpoint's ``config.json``; :class:`~recat_rl.training.data.EpisodeBatches` draws the
   batches.
-* :func:`train` runs a whole imitation run; :func:`load_policy` rebuilds a trained policy from a
-  checkpoint (EMA weights when present).
+* :func:`train` runs a whole imitation run; :func:`load_policy` loads a trained policy from a
+  checkpoint (EMA weights when present) with ``ChunkedPolicy.from_pretrained``.
 
 """
 
@@ -23,7 +23,7 @@ from recat_rl.data.dataset import dataset_stats
 from recat_rl.logs import quiet_torchrl
 from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.modules.policy import ChunkedPolicy
-from recat_rl.training.checkpoint import load_checkpoint, write_json_atomic
+from recat_rl.training.checkpoint import write_json_atomic
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.data import EpisodeBatches
 from recat_rl.training.rng import seed_all
@@ -71,12 +71,10 @@ def train(config: ImitationConfig) -> dict:
 
 
 def load_policy(path: str | os.PathLike, *, ema: bool = True) -> ChunkedPolicy:
-    """Rebuild the policy of a checkpoint (a step folder or a run folder)."""
-    ckpt = load_checkpoint(path)
-    policy = PolicyConfig.from_dict(ckpt.config).build()
-    state = ckpt.trainer_state.get("ema") if ema else None
-    policy.load_state_dict(state if state is not None else ckpt.state_dict)
-    return policy.eval()
+    """The trained policy of a checkpoint (a step folder or a run folder: its latest step), with
+    its EMA weights when it has them: :meth:`ChunkedPolicy.from_pretrained`, baselines included.
+    """
+    return ChunkedPolicy.from_pretrained(path, ema=ema)
 
 
 def _jsonable(obj):

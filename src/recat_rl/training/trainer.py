@@ -54,8 +54,11 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
+from recat_rl.modules.pretrained import load_weights
 from recat_rl.training import distributed
 from recat_rl.training.checkpoint import (
+    EMA,
+    MODEL,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
@@ -356,11 +359,11 @@ class Trainer:
             raise ValueError(
                 f"steps: checkpoint {path} is at step {state['step']}, beyond steps={self.config.steps}"
             )
-        self.model.load_state_dict(state_dict)
+        load_weights(self.model, state_dict, Path(path) / MODEL)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         if self.ema is not None:
-            self.ema.module.load_state_dict(state["ema"])
+            load_weights(self.ema.module, state["ema"], Path(path) / EMA)
             self.ema.n_averaged.copy_(state["ema_n_averaged"])
         set_rng_state(state["rng"][self.info.rank], self.generator)
         self.step = state["step"]
