@@ -35,6 +35,7 @@ Examples:
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -211,7 +212,9 @@ def save_pretrained(policy: nn.Module, directory: str | os.PathLike) -> Path:
     """Write ``policy`` as a pretrained folder at ``directory`` (module docstring) and return it.
 
     Needs ``policy.config`` (set by ``PolicyConfig.build``). An existing ``directory`` is
-    replaced whole, and only if it is empty or a pretrained folder (no other files in it).
+    replaced whole, and only if it is empty or a pretrained folder (no other files in it). A
+    save killed between its two renames leaves no ``directory`` (the old folder and the new one
+    both whole, as ``.old-*`` / ``.tmp-*`` siblings); the next save removes such leftovers.
     """
     config = getattr(policy, "config", None)
     if not hasattr(config, "to_dict"):
@@ -229,6 +232,9 @@ def save_pretrained(policy: nn.Module, directory: str | os.PathLike) -> Path:
                 "folder whole and refuses to delete anything else"
             )
     final.parent.mkdir(parents=True, exist_ok=True)
+    for prefix in (".tmp-", ".old-"):  # leftovers of a save of this folder that was killed
+        for leftover in final.parent.glob(f"{prefix}{glob.escape(final.name)}.*"):
+            shutil.rmtree(leftover, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}.", dir=final.parent))
     try:
         os.chmod(tmp, 0o755)  # mkdtemp creates 0700
