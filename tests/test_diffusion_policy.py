@@ -17,7 +17,6 @@ from recat_rl.baselines.diffusion_policy.unet1d import ConditionalUnet1D
 from recat_rl.envs import make_env
 from recat_rl.evaluation.rollout import run_episodes
 from recat_rl.modules.policy import chunk_targets
-from recat_rl.modules.pretrained import load_weights
 from recat_rl.nn.film import FiLM
 from recat_rl.training.checkpoint import load_checkpoint
 from recat_rl.training.config import TrainConfig
@@ -266,7 +265,7 @@ def test_trainer_fits_dph_and_its_checkpoint_rebuilds_the_policy(tmp_path):
     fresh = DiffusionPolicy.from_preset(
         "tiny", action_dim=8, cameras=CAMS, state_dim=8, history={"window": 2, "stride": 3}
     )
-    load_weights(fresh, ckpt.state_dict, "model.safetensors")  # tied names are stored once
+    fresh.load_state_dict(ckpt.state_dict)
     assert fresh.normalizer.fitted and torch.equal(fresh.normalizer.max, HIGH)
     z = torch.randn(2, 2, 144)
     sample = [

@@ -23,7 +23,14 @@ from recat_rl.baselines.diffusion_policy.policy import DiffusionPolicy
 from recat_rl.envs import make_env
 from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.modules.policy import ChunkedPolicy, ReCATPolicy
-from recat_rl.modules.pretrained import CONFIG, EMA_WEIGHTS, WEIGHTS, CheckpointError
+from recat_rl.modules.pretrained import (
+    CONFIG,
+    EMA_WEIGHTS,
+    WEIGHTS,
+    CheckpointError,
+    read_weights,
+    save_weights,
+)
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.imitation import load_policy
 from recat_rl.training.trainer import Trainer
@@ -152,12 +159,15 @@ def test_a_saved_policy_acts_and_learns_bit_for_bit_like_the_original(name, tmp_
 def test_tied_tensors_are_stored_once(tmp_path):
     policy = build("recat")
     state = policy.state_dict()
-    stored = load_file(policy.save_pretrained(tmp_path / "p") / WEIGHTS)
+    folder = policy.save_pretrained(tmp_path / "p")
+    stored = load_file(folder / WEIGHTS)
     # the encoder is policy.encoder and policy.module[0]: one copy on disk
     assert "module.0.camera_embed" in stored and "encoder.camera_embed" not in stored
-    assert len(stored) < len(state)
     distinct = {t.untyped_storage().data_ptr() for t in state.values()}
-    assert len(stored) == len(distinct)
+    assert len(stored) == len(distinct) < len(state)
+    restored = read_weights(folder / WEIGHTS)  # every name back, tied ones as one tensor
+    assert restored.keys() == state.keys()
+    assert restored["encoder.camera_embed"] is restored["module.0.camera_embed"]
 
 
 def test_from_pretrained_refuses_a_folder_of_another_family(tmp_path):
@@ -176,7 +186,7 @@ def test_from_pretrained_refuses_a_folder_of_another_family(tmp_path):
 
 def test_bad_folders_are_clear_errors_naming_the_file_and_the_key(tmp_path):
     folder = build("recat").save_pretrained(tmp_path / "p")
-    good = load_file(folder / WEIGHTS)
+    good = read_weights(folder / WEIGHTS)
 
     def fails(match: str, path=folder) -> None:
         with pytest.raises(CheckpointError, match=match):
@@ -186,19 +196,19 @@ def test_bad_folders_are_clear_errors_naming_the_file_and_the_key(tmp_path):
     (tmp_path / "empty").mkdir()
     fails(r"empty/config\.json: missing \(expected a pretrained folder", tmp_path / "empty")
     key = next(k for k, v in good.items() if v.ndim == 2)
-    save_file({k: v for k, v in good.items() if k != key}, folder / WEIGHTS)
+    save_weights({k: v for k, v in good.items() if k != key}, folder / WEIGHTS)
     fails(rf"p/model\.safetensors: missing tensors \['{key}'")
-    save_file({**good, "module.9.extra": torch.zeros(1)}, folder / WEIGHTS)
+    save_weights({**good, "module.9.extra": torch.zeros(1)}, folder / WEIGHTS)
     fails(r"p/model\.safetensors: unexpected tensors \['module\.9\.extra'\]")
-    save_file({**good, key: torch.zeros(3, *good[key].shape)}, folder / WEIGHTS)
+    save_weights({**good, key: torch.zeros(3, *good[key].shape)}, folder / WEIGHTS)
     fails(rf"p/model\.safetensors: tensor '{key}' is torch\.float32 \[3, .*the ReCATPolicy expects")
-    save_file({**good, key: good[key].double()}, folder / WEIGHTS)
+    save_weights({**good, key: good[key].double()}, folder / WEIGHTS)
     fails(rf"tensor '{key}' is torch\.float64")
     (folder / WEIGHTS).write_bytes((folder / WEIGHTS).read_bytes()[:1000])
     fails(r"p/model\.safetensors: not a readable safetensors file")
     (folder / WEIGHTS).unlink()
     fails(r"p/model\.safetensors: missing \(the folder has config\.json but no weights\)")
-    save_file(good, folder / WEIGHTS)
+    save_weights(good, folder / WEIGHTS)
     config = json.loads((folder / CONFIG).read_text())
     (folder / CONFIG).write_text(json.dumps({**config, "colour": "red"}))
     fails(r"p/config\.json: not a policy configuration this version of recat_rl builds .*colour")

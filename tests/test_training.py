@@ -28,7 +28,6 @@ from safetensors.torch import load_file
 from tensordict import TensorDict
 from torch import nn
 
-from recat_rl.modules.pretrained import load_weights
 from recat_rl.training import (
     CheckpointError,
     TrainConfig,
@@ -173,31 +172,16 @@ def test_checkpoint_contents_and_keep_last(tmp_path):
     assert resolved == trainer.config
 
 
-class Tied(nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.a = nn.Linear(3, 3)
-        self.b = self.a  # the same parameters under two names
-        self.register_buffer("row", self.a.weight.detach()[0])  # overlaps a.weight
-
-
-def test_tied_weights_are_stored_once_and_load_back(tmp_path):
-    model = Tied()
+def test_tied_weights_save_and_load(tmp_path):
+    shared = torch.randn(3, 3)
+    state = {"a.weight": shared, "b.weight": shared, "c": shared[0]}
     save_checkpoint(
-        tmp_path,
-        1,
-        model_state=model.state_dict(),
-        model_config={},
-        train_config={},
-        trainer_state={},
+        tmp_path, 1, model_state=state, model_config={}, train_config={}, trainer_state={}
     )
     loaded, _, _ = load_checkpoint(tmp_path)
-    assert sorted(loaded) == ["a.bias", "a.weight", "row"]  # b.* once, as a.*
-    fresh = Tied()
-    load_weights(fresh, loaded, "model.safetensors")
-    assert fresh.b.weight is fresh.a.weight
-    for key, value in model.state_dict().items():
-        assert torch.equal(fresh.state_dict()[key], value), key
+    assert all(torch.equal(loaded[k], v) for k, v in state.items())
+    stored = load_file(tmp_path / "checkpoints" / "step_1" / "model.safetensors")
+    assert sorted(stored) == ["a.weight", "c"]  # the tied name once, the overlapping view a copy
 
 
 SAVER = """

@@ -6,8 +6,8 @@ Layout of a pretrained folder ``DIR`` (what :meth:`ChunkedPolicy.save_pretrained
     DIR/config.json          policy.config.to_dict(): rebuilds the policy (PolicyConfig.from_dict)
     DIR/model.safetensors    policy.state_dict(): parameters and persistent buffers (the
                              normalization statistics among them); a tensor that several names
-                             share (the same view, e.g. ``encoder.*`` and ``module.0.*``) is
-                             stored once, under its first name
+                             share (``module.0.*`` is ``encoder.*``) is stored once, under its
+                             first name, the others listed in the metadata (``"tied"``)
     DIR/ema.safetensors      optional, the same keys: an average of the weights (training
                              checkpoints hold one when EMA is on)
 
@@ -45,7 +45,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+from safetensors.torch import save_file
 from torch import nn
 
 if TYPE_CHECKING:
@@ -60,6 +61,7 @@ CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 STEP_PREFIX = "step_"
 PRETRAINED_FILES = (CONFIG, WEIGHTS, EMA_WEIGHTS)
+TIED = "tied"  # safetensors metadata: {name: stored name} of the names stored once
 
 
 class CheckpointError(ValueError):
@@ -86,50 +88,57 @@ def save_weights(tensors: Mapping[str, torch.Tensor], path: str | os.PathLike) -
     """Write a state dict to a safetensors file and fsync it.
 
     A tensor that several names share (the same view of the same storage: tied weights) is
-    stored once, under its first name (:func:`load_weights` restores the others from the
-    module); tensors that only overlap are stored as copies; every tensor is made contiguous
-    and moved to the CPU.
+    stored once, under its first name, the other names listed in the file's metadata
+    (``"tied"``: ``{name: stored name}``, which :func:`read_weights` restores); tensors that only
+    overlap are stored as copies; every tensor is made contiguous and moved to the CPU.
 
     Examples:
         >>> import tempfile
+        >>> from safetensors.torch import load_file
         >>> w = torch.ones(2, 2)
         >>> path = Path(tempfile.mkdtemp()) / "w.safetensors"
         >>> save_weights({"a": w, "b": w, "c": w[0]}, path)
-        >>> sorted(read_weights(path))
-        ['a', 'c']
+        >>> sorted(load_file(path)), sorted(read_weights(path))
+        (['a', 'c'], ['a', 'b', 'c'])
     """
     out: dict[str, torch.Tensor] = {}
-    views: set[tuple] = set()
+    stored: dict[tuple, str] = {}
+    tied: dict[str, str] = {}
     storages: set[int] = set()
     for key, value in tensors.items():
         if not isinstance(value, torch.Tensor):
             raise ValueError(f"tensors[{key!r}]: expected a tensor, got {type(value).__name__}")
-        if value.numel() == 0:
-            out[key] = value.detach().cpu().contiguous().clone()
-            continue
         view = _view(value)
-        if view in views:
-            continue  # tied: restored from its first name at load
-        views.add(view)
+        if value.numel() and view in stored:
+            tied[key] = stored[view]
+            continue
+        stored[view] = key
         value = value.detach().cpu().contiguous()
-        if value.untyped_storage().data_ptr() in storages:
+        if value.numel() and value.untyped_storage().data_ptr() in storages:
             value = value.clone()  # overlaps a tensor stored already: a copy of its own
         storages.add(value.untyped_storage().data_ptr())
         out[key] = value
-    save_file(out, path)
+    save_file(out, path, metadata={TIED: json.dumps(tied)} if tied else None)
     fsync(path)
 
 
 def read_weights(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """The tensors of a safetensors file (on the CPU); :class:`CheckpointError` naming the file
-    when it is missing or unreadable."""
+    """The tensors of a safetensors file (on the CPU), tied names restored (:func:`save_weights`);
+    :class:`CheckpointError` naming the file when it is missing or unreadable."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: missing")
     try:
-        return load_file(path)
+        with safe_open(path, framework="pt", device="cpu") as f:
+            tensors = {key: f.get_tensor(key) for key in f.keys()}
+            tied = json.loads((f.metadata() or {}).get(TIED, "{}"))
     except Exception as err:
         raise CheckpointError(f"{path}: not a readable safetensors file ({err})") from err
+    for name, source in tied.items():
+        if source not in tensors:
+            raise CheckpointError(f"{path}: {name!r} is tied to {source!r}, which is not stored")
+        tensors[name] = tensors[source]
+    return tensors
 
 
 def read_json(path: str | os.PathLike) -> object:
@@ -147,10 +156,9 @@ def read_json(path: str | os.PathLike) -> object:
 def load_weights(
     module: nn.Module, tensors: Mapping[str, torch.Tensor], source: str | os.PathLike
 ) -> None:
-    """Load ``tensors`` (as :func:`save_weights` wrote them) into ``module``, checking them
-    first: every entry of ``module.state_dict()`` must be present (a tied name through any name
-    of its tensor), none may be unknown, each must have the module's shape and dtype.
-    Otherwise :class:`CheckpointError` names ``source`` (the file) and the keys; nothing is
+    """Load ``tensors`` into ``module`` after checking them: every entry of
+    ``module.state_dict()`` present, none unknown, each of the module's shape and dtype;
+    otherwise :class:`CheckpointError` names ``source`` (the file) and the keys, and nothing is
     loaded.
 
     Examples:
@@ -168,30 +176,20 @@ def load_weights(
             f"{source}: unexpected tensors {unexpected[:5]} ({len(unexpected)} of "
             f"{len(tensors)}) that the {name} does not have"
         )
-    groups: dict[tuple, list[str]] = {}
-    for key, value in expected.items():
-        groups.setdefault(_view(value) if value.numel() else (key,), []).append(key)
-    full, missing = {}, []
-    for names in groups.values():
-        given = next((k for k in names if k in tensors), None)
-        if given is None:
-            missing += names
-            continue
-        for key in names:
-            full[key] = tensors[key] if key in tensors else tensors[given]
+    missing = [k for k in expected if k not in tensors]
     if missing:
         raise CheckpointError(
             f"{source}: missing tensors {missing[:5]} ({len(missing)} of {len(expected)}) that "
             f"the {name} expects"
         )
-    for key, value in full.items():
+    for key, value in tensors.items():
         want = expected[key]
         if value.shape != want.shape or value.dtype != want.dtype:
             raise CheckpointError(
                 f"{source}: tensor {key!r} is {value.dtype} {list(value.shape)}, the {name} "
                 f"expects {want.dtype} {list(want.shape)}"
             )
-    module.load_state_dict(full)
+    module.load_state_dict(dict(tensors))
 
 
 def write_pretrained(
