@@ -180,6 +180,8 @@ def test_tied_weights_save_and_load(tmp_path):
     )
     loaded, _, _ = load_checkpoint(tmp_path)
     assert all(torch.equal(loaded[k], v) for k, v in state.items())
+    stored = load_file(tmp_path / "checkpoints" / "step_1" / "model.safetensors")
+    assert sorted(stored) == ["a.weight", "c"]  # the tied name once, the overlapping view a copy
 
 
 SAVER = """
