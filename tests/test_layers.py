@@ -27,8 +27,8 @@ MAY_IMPORT: dict[str, set[str]] = {
     "envs": set(),
     "data": {"envs"},
     "training": BELOW_TRAINING,
-    "evaluation": BELOW_TRAINING | {"training"},  # until policies load with from_pretrained
-    "serving": BELOW_TRAINING | {"evaluation", "training"},  # the same
+    "evaluation": BELOW_TRAINING,
+    "serving": BELOW_TRAINING | {"evaluation"},
     "study": BELOW_TOP,
     "demo": BELOW_TOP | {"study"},
     "bench": BELOW_TOP | {"study", "demo"},
