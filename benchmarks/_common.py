@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import tempfile
 from pathlib import Path
 
 import torch
+
+from recat_rl.files import write_json_atomic
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -27,10 +27,6 @@ def machine() -> dict:
 
 def write_results(name: str, payload: dict) -> Path:
     """Write ``benchmarks/results/<name>.json`` atomically (temp file + rename)."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(dir=RESULTS, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump({"machine": machine(), **payload}, f, indent=2)
-    os.replace(tmp, path)
+    write_json_atomic(path, {"machine": machine(), **payload}, indent=2)
     return path

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import tyro
 
+from recat_rl.files import write_json_atomic
 from recat_rl.study import StudyConfig, run_study
-from recat_rl.training.checkpoint import write_json_atomic
 
 DEMO = StudyConfig(
     out="runs/demo",

@@ -61,8 +61,9 @@ from recat_rl.evaluation.report import (
     summary_table,
     write_study_media,
 )
+from recat_rl.files import write_json_atomic
 from recat_rl.modules.configuration import PolicyConfig
-from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, write_json_atomic
+from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.imitation import ImitationConfig, load_policy, train
 from recat_rl.training.methods import method_config

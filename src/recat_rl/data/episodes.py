@@ -66,6 +66,8 @@ from filelock import FileLock
 from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
+from recat_rl.files import write_json_atomic
+
 MANIFEST = "manifest.json"
 EPISODES = "episodes"
 BUFFER = "buffer"
@@ -88,41 +90,6 @@ def dataset_lock(root: str | os.PathLike, name: str = LOCK) -> FileLock:
     merged-buffer rebuilds; re-entrant within a process) or another ``name``.
     ``with lock:`` waits for it; ``with lock.acquire(timeout=0):`` fails at once if held."""
     return FileLock(Path(root).resolve() / name, is_singleton=True)
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a unique temporary file, fsync and ``os.replace`` (a
-    reader sees the old or the new file, never a part); the file is readable by everyone.
-
-    Examples:
-        >>> import tempfile
-        >>> p = Path(tempfile.mkdtemp()) / "a.txt"
-        >>> write_text_atomic(p, "hello")
-        >>> p.read_text(), oct(p.stat().st_mode & 0o777)
-        ('hello', '0o644')
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
-def write_json_atomic(path: str | os.PathLike, obj: object) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically (:func:`write_text_atomic`)."""
-    write_text_atomic(path, json.dumps(obj, indent=1))
 
 
 def _read_json(path: Path) -> object:

@@ -29,7 +29,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from recat_rl.data.episodes import write_json_atomic
+from recat_rl.files import write_json_atomic
 from recat_rl.keys import ACTION, STATE
 
 DEFAULT_KEYS: tuple[NestedKey, ...] = (ACTION, STATE)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 import textwrap
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -30,6 +30,7 @@ import numpy as np
 from recat_rl.evaluation.metrics import wilson_interval
 from recat_rl.evaluation.rollout import EpisodeResult
 from recat_rl.evaluation.stages import TASK_LABELS, stage_columns, task_columns
+from recat_rl.files import write_atomic
 
 
 def plot_stages(
@@ -172,29 +173,6 @@ def read_video(path: str | os.PathLike) -> tuple[np.ndarray, float]:
     with imageio.get_reader(path, format="FFMPEG") as reader:
         fps = float(reader.get_meta_data()["fps"])
         return np.stack([np.asarray(f)[..., :3] for f in reader]), fps
-
-
-def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
-    """Call ``write(tmp)`` on a temporary path next to ``path`` (same suffix), then rename it
-    to ``path`` (``os.replace``): a reader never sees a half-written file; on an error the
-    temporary file is removed and ``path`` is left as it was. Returns ``path``.
-
-    Examples:
-        >>> import tempfile
-        >>> target = Path(tempfile.mkdtemp()) / "note.txt"
-        >>> write_atomic(target, lambda tmp: tmp.write_text("done")).read_text()
-        'done'
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
 
 
 class Caption(NamedTuple):

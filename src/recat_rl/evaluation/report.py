@@ -56,17 +56,16 @@ from typing import Any
 import numpy as np
 from torch import nn
 
-from recat_rl.data.episodes import write_text_atomic
 from recat_rl.evaluation.media import (
     plot_stages,
     side_by_side,
     stage_reached,
-    write_atomic,
     write_video,
 )
 from recat_rl.evaluation.metrics import latency_stats, wilson_interval
 from recat_rl.evaluation.rollout import EpisodeResult
 from recat_rl.evaluation.stages import TASK_LABELS, check_methods, stage_columns, task_columns
+from recat_rl.files import write_text_atomic
 
 SCHEMA_VERSION = 1
 
@@ -552,6 +551,6 @@ def write_study_media(
     lines += ["", f"Verdict: {line}.", ""]
     table = out / "table.md"
     text = (table.read_text() + "\n" if table.exists() else "") + "\n".join(lines)
-    write_atomic(table, lambda tmp: tmp.write_text(text))
+    write_text_atomic(table, text)
     printed += [f"table: {table}", f"verdict: {line}"]
     return "\n".join(printed)

@@ -44,7 +44,7 @@ from typing import NamedTuple
 import torch
 from safetensors.torch import load_file, save_file
 
-from recat_rl.data.episodes import write_json_atomic  # re-exported: the one atomic JSON writer
+from recat_rl.files import write_json_atomic, write_text_atomic
 
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
@@ -208,14 +208,7 @@ def save_checkpoint(
         shutil.rmtree(stale)
     os.replace(tmp, final)
     _fsync_dir(root)
-    latest = root / LATEST
-    tmp_latest = root / f"{TMP}{LATEST}"
-    with open(tmp_latest, "w") as f:
-        f.write(final.name + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp_latest, latest)
-    _fsync_dir(root)
+    write_text_atomic(root / LATEST, final.name + "\n")
     for old in list_checkpoints(run_dir)[:-keep_last]:
         if old != final:
             shutil.rmtree(old)

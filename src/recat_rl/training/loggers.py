@@ -29,6 +29,8 @@ from pathlib import Path
 from torchrl.record.loggers import Logger, get_logger
 from tqdm import tqdm
 
+from recat_rl.files import write_text_atomic
+
 LOGS = "logs"
 NO_PROGRESS_ENV = "RECAT_RL_NO_PROGRESS"
 
@@ -63,9 +65,7 @@ def trim_csv(out_dir: str | os.PathLike, step: int) -> None:
         kept = [line for line in lines if int(line.split(",")[0]) <= step]
         if len(kept) == len(lines):
             continue
-        tmp = path.with_name(f".tmp-{path.name}")
-        tmp.write_text("".join(line + "\n" for line in kept))
-        os.replace(tmp, path)
+        write_text_atomic(path, "".join(line + "\n" for line in kept))
 
 
 def progress_enabled(is_main: bool) -> bool:

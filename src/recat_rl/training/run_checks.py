@@ -26,7 +26,7 @@ import os
 from pathlib import Path
 
 from recat_rl.data.dataset import dataset_identity
-from recat_rl.data.episodes import write_json_atomic
+from recat_rl.files import write_json_atomic
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.data import EpisodeBatches
 from recat_rl.training.imitation import ImitationConfig
