@@ -3,7 +3,8 @@
 
 * :class:`~recat_rl.modules.configuration.PolicyConfig` rebuilds a policy; it is saved as the
   checkpoint's ``config.json``; :class:`~recat_rl.training.data.EpisodeBatches` draws the
-  batches.
+  batches (TorchRL's replay buffer) and :class:`~recat_rl.training.loss.ReCATLoss` (a TorchRL
+  ``LossModule``) takes the loss.
 * :func:`train` runs a whole imitation run; :func:`load_policy` rebuilds a trained policy from a
   checkpoint (EMA weights when present).
 
@@ -19,13 +20,16 @@ from pathlib import Path
 
 import recat_rl.baselines  # noqa: F401  (registers the baselines' memory kinds and families)
 from recat_rl import keys
+from recat_rl.baselines import DiffusionPolicy
 from recat_rl.data.dataset import dataset_stats
+from recat_rl.files import write_json_atomic
 from recat_rl.logs import quiet_torchrl
 from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.modules.policy import ChunkedPolicy
-from recat_rl.training.checkpoint import load_checkpoint, write_json_atomic
+from recat_rl.training.checkpoint import load_checkpoint
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.data import EpisodeBatches
+from recat_rl.training.loss import ReCATLoss
 from recat_rl.training.rng import seed_all
 from recat_rl.training.trainer import Trainer
 
@@ -64,9 +68,10 @@ def train(config: ImitationConfig) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         resolved = dataclasses.replace(config, policy=policy_config)
         write_json_atomic(out / "run_config.json", _jsonable(dataclasses.asdict(resolved)))
-        trainer = Trainer(
-            policy, policy.loss, batches, config.train, model_config=policy_config.to_dict()
+        loss = ReCATLoss(
+            policy, term="diffusion" if isinstance(policy, DiffusionPolicy) else "flow"
         )
+        trainer = Trainer(policy, loss, batches, config.train, model_config=policy_config.to_dict())
         return trainer.fit(resume=config.resume)
 
 

@@ -3,14 +3,17 @@
 One step ``n = 1, ..., steps``::
 
     batch = batches(n - 1, generator)         # reproducible from the seeded generator
-    loss  = loss_fn(batch)                    # under bf16 autocast on CUDA (config.amp)
+    out   = loss_fn(batch)                    # under bf16 autocast on CUDA (config.amp)
+    loss  = sum of out's "loss_*" entries     # a TorchRL LossModule's TensorDict (or out itself)
     loss.backward(); g = clip_grad_norm_(params, grad_clip)
     AdamW step at lr * f(n)                   # warmup + cosine (recat_rl.training.schedule)
     ema <- ema_decay * ema + (1 - ema_decay) * params   # torch.optim.swa_utils.AveragedModel
 
-AdamW decays only parameters with two or more dimensions (matrices, embeddings), not biases
-and norm gains. Every ``log_every`` steps the window's mean loss (averaged over ranks), the
-lr, the last gradient norm and steps/s go to the TorchRL logger; every ``checkpoint_every``
+``loss_fn`` is a TorchRL ``LossModule`` (e.g. :class:`~recat_rl.training.loss.ReCATLoss`),
+or any callable returning such a TensorDict of named terms or a scalar loss tensor. AdamW decays
+only parameters with two or more dimensions (matrices, embeddings), not biases and norm gains.
+Every ``log_every`` steps the window's mean loss and the mean of each ``loss_*`` term (averaged
+over ranks), the lr, the last gradient norm and steps/s go to the TorchRL logger; every ``checkpoint_every``
 steps and at the end a checkpoint is written (:mod:`recat_rl.training.checkpoint`).
 
 Contract with the caller: ``loss_fn`` computes the loss through ``model`` (it may close over
@@ -54,13 +57,9 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
+from recat_rl.files import write_json_atomic
 from recat_rl.training import distributed
-from recat_rl.training.checkpoint import (
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-    write_json_atomic,
-)
+from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.loggers import make_logger, progress_bar, progress_enabled, trim_csv
 from recat_rl.training.rng import rng_state, seed_all, set_rng_state
@@ -80,16 +79,40 @@ RESUME_FIELDS = (
 )
 
 
-class _LossModel(nn.Module):
-    """``model`` (and ``loss_fn`` when it is a module) with the loss as ``forward``: DDP's unit."""
+LossFn = Callable[[TensorDictBase], Tensor | TensorDictBase]
 
-    def __init__(self, model: nn.Module, loss_fn: Callable[[TensorDictBase], Tensor]) -> None:
+
+class _LossModel(nn.Module):
+    """``model`` (and ``loss_fn`` when it is a module) with the loss as ``forward``: DDP's unit.
+
+    ``forward(batch) -> (loss, terms)``: ``terms`` the ``loss_*`` entries of a TensorDict output
+    (``{}`` for a scalar output) and ``loss`` their sum (or the scalar).
+    """
+
+    def __init__(self, model: nn.Module, loss_fn: LossFn) -> None:
         super().__init__()
         self.model = model
         self.loss_fn = loss_fn
 
-    def forward(self, batch: TensorDictBase) -> Tensor:
-        return self.loss_fn(batch)
+    def forward(self, batch: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
+        out = self.loss_fn(batch)
+        if not isinstance(out, TensorDictBase):
+            _check_scalar("loss_fn", out)
+            return out, {}
+        terms = {k: v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_")}
+        if not terms:
+            raise ValueError(
+                f"loss_fn: its TensorDict has no 'loss_*' entry (keys {list(out.keys())})"
+            )
+        for name, value in terms.items():
+            _check_scalar(f"loss_fn: {name!r}", value)
+        return sum(terms.values()), terms
+
+
+def _check_scalar(name: str, loss: object) -> None:
+    if not isinstance(loss, Tensor) or loss.ndim != 0 or not loss.is_floating_point():
+        shape = list(loss.shape) if isinstance(loss, Tensor) else type(loss).__name__
+        raise ValueError(f"{name}: expected a scalar (0-dim) float tensor, got {shape}")
 
 
 class Trainer:
@@ -97,7 +120,8 @@ class Trainer:
 
     Args:
         model: the module whose parameters are optimized and checkpointed (moved to the device).
-        loss_fn: ``batch -> scalar loss``, computed through ``model``.
+        loss_fn: ``batch -> TensorDict`` of ``loss_*`` terms (a TorchRL ``LossModule``) or
+            ``batch -> scalar loss``, computed through ``model``.
         batches: ``(step, generator) -> TensorDictBase``, the batch of 0-based ``step`` drawn
             with ``generator`` only (so that a resumed run draws the same batches).
         config: the run's options.
@@ -108,7 +132,7 @@ class Trainer:
     def __init__(
         self,
         model: nn.Module,
-        loss_fn: Callable[[TensorDictBase], Tensor],
+        loss_fn: LossFn,
         batches: Callable[[int, torch.Generator], TensorDictBase],
         config: TrainConfig,
         *,
@@ -118,7 +142,7 @@ class Trainer:
         if not isinstance(model, nn.Module):
             raise ValueError(f"model: expected a torch.nn.Module, got {type(model).__name__}")
         if not callable(loss_fn):
-            raise ValueError("loss_fn: expected a callable batch -> scalar loss tensor")
+            raise ValueError("loss_fn: expected a LossModule or a callable batch -> scalar loss")
         if not callable(batches):
             raise ValueError("batches: expected a callable (step, generator) -> TensorDictBase")
         if not isinstance(config, TrainConfig):
@@ -191,8 +215,9 @@ class Trainer:
     def fit(self, resume: bool = False) -> dict:
         """Train up to ``config.steps``; return the last logged scalars and the checkpoint path.
 
-        Returns a dict with ``step``, ``loss``, ``lr``, ``grad_norm``, ``steps_per_s``,
-        ``checkpoint`` (path of the last checkpoint) and ``seconds`` (wall time of the loop).
+        Returns a dict with ``step``, ``loss`` (the total), each ``loss_*`` term of a
+        ``LossModule``, ``lr``, ``grad_norm``, ``steps_per_s``, ``checkpoint`` (path of the last
+        checkpoint) and ``seconds`` (wall time of the loop).
         """
         created = False
         try:
@@ -250,35 +275,40 @@ class Trainer:
         summary = dict.fromkeys(("loss", "lr", "grad_norm", "steps_per_s", "checkpoint"))
         summary["step"] = self.step
         start = window_start = time.perf_counter()
-        window_loss, window_steps = torch.zeros((), device=self.device), 0
+        window: dict[str, Tensor] = {}  # name -> sum over the window's steps
+        window_steps = 0
         while self.step < cfg.steps:
             lr = self.scheduler.get_last_lr()[0]
-            loss, grad_norm = self._train_step(runner)
+            loss, terms, grad_norm = self._train_step(runner)
             self.step += 1
-            window_loss += loss.detach().float()
+            for name, value in {"loss": loss, **terms}.items():
+                window[name] = window.get(name, 0) + value.detach().float()
             window_steps += 1
             bar.update(1)
             if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                mean_loss = distributed.mean_over_ranks(window_loss / window_steps, info).item()
+                means = {
+                    name: distributed.mean_over_ranks(total / window_steps, info).item()
+                    for name, total in window.items()
+                }
                 now = time.perf_counter()
                 summary.update(
                     step=self.step,
-                    loss=mean_loss,
+                    **means,
                     lr=lr,
                     grad_norm=grad_norm.item(),
                     steps_per_s=window_steps / (now - window_start),
                 )
                 if logger is not None:
-                    for name in ("loss", "lr", "grad_norm", "steps_per_s"):
+                    for name in (*means, "lr", "grad_norm", "steps_per_s"):
                         logger.log_scalar(name, summary[name], step=self.step)
-                bar.set_postfix(loss=f"{mean_loss:.4g}", refresh=False)
-                window_loss, window_steps, window_start = window_loss.zero_(), 0, now
+                bar.set_postfix(loss=f"{means['loss']:.4g}", refresh=False)
+                window, window_steps, window_start = {}, 0, now
             if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
                 summary["checkpoint"] = self._save()
         summary["seconds"] = time.perf_counter() - start
         return summary
 
-    def _train_step(self, runner: nn.Module) -> tuple[Tensor, Tensor]:
+    def _train_step(self, runner: nn.Module) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         batch = self.batches(self.step, self.generator)
         if not isinstance(batch, TensorDictBase):
             raise ValueError(
@@ -288,10 +318,7 @@ class Trainer:
         batch = batch.to(self.device)
         amp = self.config.amp == "bf16"
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
-            loss = runner(batch)
-        if not isinstance(loss, Tensor) or loss.ndim != 0 or not loss.is_floating_point():
-            shape = list(loss.shape) if isinstance(loss, Tensor) else type(loss).__name__
-            raise ValueError(f"loss_fn: expected a scalar (0-dim) float tensor, got {shape}")
+            loss, terms = runner(batch)
         if not loss.requires_grad:
             raise ValueError("loss_fn: the loss does not depend on any trainable parameter")
         self.optimizer.zero_grad(set_to_none=True)
@@ -307,7 +334,7 @@ class Trainer:
         self.scheduler.step()
         if self.ema is not None:
             self.ema.update_parameters(self.model)
-        return loss, grad_norm
+        return loss, terms, grad_norm
 
     def _save(self) -> str | None:
         rngs = distributed.gather_objects(rng_state(self.generator), self.info)
