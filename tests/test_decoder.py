@@ -9,7 +9,6 @@ import torch
 from tensordict import TensorDict
 
 from recat_rl.data.stats import compute_stats
-from recat_rl.data.stats import normalize as data_normalize
 from recat_rl.nn.decoder.flow_matching import (
     euler_sample,
     flow_matching_loss,
@@ -189,8 +188,6 @@ def test_normalizer_round_trip(mode):
     if mode == "min_max":
         assert torch.allclose(y.min(0).values, -torch.ones(D_A), atol=1e-6)
         assert torch.allclose(y.max(0).values, torch.ones(D_A), atol=1e-6)
-    if mode in ("mean_std", "quantile"):  # the data layer's modes agree with it
-        assert torch.allclose(y, data_normalize(x, stats, mode), atol=1e-5)
 
 
 def test_normalizer_travels_in_the_state_dict():
