@@ -49,10 +49,10 @@ from recat_rl.nn.mixers.conv import ShortConv
 from recat_rl.nn.mixers.norm import GatedRMSNorm
 from recat_rl.ops.gated_delta_rule import (
     check_chunk_size,
-    compute_dtype,
     gated_delta_rule_chunked,
     gated_delta_rule_step,
 )
+from recat_rl.ops.precision import compute_dtype
 
 QK_NORM_EPS = 1e-6
 

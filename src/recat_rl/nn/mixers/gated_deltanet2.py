@@ -36,8 +36,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from recat_rl.nn.mixers.gated_deltanet import DeltaMixerBase, decay_init
-from recat_rl.ops.gated_delta_rule import compute_dtype
 from recat_rl.ops.gated_delta_rule2 import gated_delta_rule2_chunked, gated_delta_rule2_step
+from recat_rl.ops.precision import compute_dtype
 
 
 class GatedDeltaNet2(DeltaMixerBase):
