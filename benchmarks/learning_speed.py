@@ -21,8 +21,9 @@ against another checkout's package (``PYTHONPATH=SRC``), e.g. the code before a 
     git worktree add /tmp/before 571b633
     python benchmarks/learning_speed.py --data /tmp/ds_speed --tree before=/tmp/before/src
 
-The script uses only APIs both trees have (``EpisodeBatches``, ``PolicyConfig``, ``Trainer``,
-``policy.loss``). ``--after`` gives the training options of the "after" configuration
+The script uses only APIs both trees have (``EpisodeBatches(path, batch_size)``,
+``merged_storage``, ``PolicyConfig``, ``Trainer``, ``policy.loss``); a tree that has
+``recat_rl.training.loss.ReCATLoss`` trains through it, as ``recat-rl train`` does. ``--after`` gives the training options of the "after" configuration
 (``decoder_steps``, ``batch_size``, ``lr``). The clock is the process's CPU time (``--threads``
 threads, 1 by default): on a machine shared with other jobs it is what a quiet machine's wall
 time would be, where wall time measures the neighbours; both are recorded. The *learning-per-
@@ -60,6 +61,7 @@ def _worker(args: argparse.Namespace) -> dict:
     import recat_rl
     from recat_rl import keys
     from recat_rl.data.dataset import dataset_stats
+    from recat_rl.data.episodes import merged_storage
     from recat_rl.modules.configuration import PolicyConfig
     from recat_rl.training.config import TrainConfig
     from recat_rl.training.data import EpisodeBatches
@@ -73,7 +75,7 @@ def _worker(args: argparse.Namespace) -> dict:
     config = method_config(args.method, base).for_data(data)
     policy = config.build()
     policy.set_normalization(dataset_stats(args.data)[keys.ACTION])
-    eval_batches = [_episode(data, span) for span in data.spans]
+    eval_batches = _episodes(merged_storage(args.data))
 
     def fit_loss() -> float:
         was, policy.decoder_steps = policy.decoder_steps, None
@@ -128,7 +130,13 @@ def _worker(args: argparse.Namespace) -> dict:
         clock["mark"] = (time.process_time(), time.perf_counter())
         return batch
 
-    trainer = Trainer(policy, policy.loss, batches, cfg, model_config=config.to_dict())
+    try:
+        from recat_rl.training.loss import ReCATLoss
+
+        loss = ReCATLoss(policy)
+    except ImportError:  # a tree from before the loss module
+        loss = policy.loss
+    trainer = Trainer(policy, loss, batches, cfg, model_config=config.to_dict())
     os.environ.setdefault("TQDM_DISABLE", "1")
     trainer.fit()
     now = (time.process_time(), time.perf_counter())
@@ -147,19 +155,24 @@ def _worker(args: argparse.Namespace) -> dict:
     return result
 
 
-def _episode(data, span: tuple[int, int]):
-    """Episode ``data.data[span]`` as a ``[1, T]`` batch (as EpisodeBatches draws them)."""
+def _episodes(storage) -> list:
+    """Every episode of a dataset's merged storage as a ``[1, T]`` batch, all steps valid."""
     import torch
     from tensordict import NonTensorStack
 
     from recat_rl import keys
 
-    ep = data.data[slice(*span)]
-    batch = ep.exclude(keys.INSTRUCTION, "next").to_tensordict().unsqueeze(0)
-    T = batch.shape[1]
-    batch["mask"] = torch.ones(1, T, dtype=torch.bool)
-    batch[keys.INSTRUCTION] = NonTensorStack.from_list([[ep[0].get(keys.INSTRUCTION)] * T])
-    return batch
+    data = storage[: len(storage)]
+    lengths = torch.unique_consecutive(data.get("episode"), return_counts=True)[1].tolist()
+    batches, start = [], 0
+    for length in lengths:
+        ep = data[start : start + length]
+        start += length
+        batch = ep.exclude(keys.INSTRUCTION, "next").to_tensordict().unsqueeze(0)
+        batch["mask"] = torch.ones(1, length, dtype=torch.bool)
+        batch[keys.INSTRUCTION] = NonTensorStack.from_list([[ep[0].get(keys.INSTRUCTION)] * length])
+        batches.append(batch)
+    return batches
 
 
 def _profile(policy, data, n: int, torch) -> dict:

@@ -24,7 +24,7 @@ from recat_rl.envs.maniskill.experts import ManiSkillExpert
 from recat_rl.envs.maniskill.tasks import TASKS
 from recat_rl.evaluation.rollout import run_episodes
 from recat_rl.modules import ReCATPolicy
-from recat_rl.training.data import EpisodeBatches
+from recat_rl.training.data import MASK, EpisodeBatches
 
 SIZE = 32  # the tiny preset's image size
 RGB_CAMERAS = {"PickCube-v1": ("base_camera",), **{t: ("side", "wrist") for t in TASKS}}
@@ -164,9 +164,9 @@ def test_demonstrations_collect_into_the_dataset_layout(tmp_path):
     batches = EpisodeBatches(tmp_path, batch_size=2)
     assert len(batches) == 2 and batches.action_dim == 4
     batch = batches(0, torch.Generator().manual_seed(0))
-    assert batch[keys.STATE].shape[:2] == batch["mask"].shape
+    assert batch[keys.STATE].shape[:2] == batch[MASK].shape
     assert batch[keys.INSTRUCTION][0][0].startswith("touch the stove, wait two")
-    assert batch["wait_ok"][batch["mask"]].any()
+    assert batch["wait_ok"][batch[MASK]].any()
     # recat-rl train takes the dataset as it takes a PyBullet one: dimensions and cameras from it
     run = tmp_path / "run"
     args = ["train", "--data", str(tmp_path), "--policy.preset", "tiny", "--train.steps", "1"]

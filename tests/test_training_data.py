@@ -74,6 +74,7 @@ def mixed_batch(batches: EpisodeBatches) -> TensorDict:
 def test_a_batch_is_the_padded_whole_episodes_of_before(demos):
     batches = EpisodeBatches(demos, batch_size=3)
     assert (batches.action_dim, batches.state_dim, batches.cameras) == (8, 8, ("side", "wrist"))
+    assert len(batches) == 3
     batch = mixed_batch(batches)
     picks = batch["episode"][:, 0].tolist()
     ref = padded_episodes(demos, picks)

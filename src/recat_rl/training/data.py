@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 
 from recat_rl import keys
-from recat_rl.data.dataset import load_demonstrations
+from recat_rl.data.dataset import EPISODE_KEY, load_demonstrations
 
 MASK = ("collector", "mask")
 
@@ -40,6 +40,12 @@ class EpisodeBatches:
         self.buffer = load_demonstrations(path, episodes_per_batch=batch_size)
         self.batch_size = batch_size
         self._first = self.buffer.storage[0]
+        episode = self.buffer.storage[: len(self.buffer.storage)].get(EPISODE_KEY)
+        self._episodes = len(torch.unique_consecutive(episode))
+
+    def __len__(self) -> int:
+        """The number of episodes in the dataset."""
+        return self._episodes
 
     @property
     def action_dim(self) -> int:
