@@ -24,7 +24,7 @@ from torchrl.objectives import ClipPPOLoss, LossModule
 from recat_rl import keys
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.data.dataset import dataset_stats
-from recat_rl.data.episodes import read_episode
+from recat_rl.data.episodes import read_episode, read_manifest
 from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.data import MASK, EpisodeBatches
@@ -62,20 +62,23 @@ def policy_for(batches: EpisodeBatches, root, **options):
     return policy
 
 
-def mixed_batch(batches: EpisodeBatches) -> TensorDict:
-    """A batch whose episodes have different lengths (so that one row is padded)."""
-    for seed in range(20):
+def mixed_batch(batches: EpisodeBatches, root) -> TensorDict:
+    """A batch whose episodes have different lengths (so that a row is padded), without the
+    dataset's longest episode (so that the buffer's padding to it is cut)."""
+    longest = max(e["steps"] for e in read_manifest(root)["episodes"])
+    for seed in range(50):
         batch = batches(0, torch.Generator().manual_seed(seed))
-        if len(set(batch.get(MASK).sum(1).tolist())) > 1:
+        lengths = batch.get(MASK).sum(1).tolist()
+        if len(set(lengths)) > 1 and max(lengths) < longest:
             return batch
-    raise AssertionError("20 batches without two episode lengths")
+    raise AssertionError("50 batches without two episode lengths below the longest")
 
 
 def test_a_batch_is_the_padded_whole_episodes_of_before(demos):
     batches = EpisodeBatches(demos, batch_size=3)
     assert (batches.action_dim, batches.state_dim, batches.cameras) == (8, 8, ("side", "wrist"))
     assert len(batches) == 3
-    batch = mixed_batch(batches)
+    batch = mixed_batch(batches, demos)
     picks = batch["episode"][:, 0].tolist()
     ref = padded_episodes(demos, picks)
     mask = ref["mask"]
@@ -91,7 +94,7 @@ def test_a_batch_is_the_padded_whole_episodes_of_before(demos):
 @pytest.mark.parametrize("family", ["recat", "diffusion"])
 def test_the_loss_on_a_batch_is_the_loss_of_before(demos, family):
     batches = EpisodeBatches(demos, batch_size=3)
-    batch = mixed_batch(batches)
+    batch = mixed_batch(batches, demos)
     ref = padded_episodes(demos, batch["episode"][:, 0].tolist())
     memory = "recat" if family == "recat" else "none"
     policy = policy_for(batches, demos, policy=family, memory=memory)
@@ -163,7 +166,7 @@ def test_recat_loss_trains_in_a_torchrl_loop_like_clip_ppo(demos):
 
 def test_set_keys_renames_the_inputs(demos):
     batches = EpisodeBatches(demos, batch_size=2)
-    batch = mixed_batch(batches)
+    batch = mixed_batch(batches, demos)
     loss = ReCATLoss(policy_for(batches, demos))
     torch.manual_seed(2)
     plain = loss(batch)["loss_flow"]
