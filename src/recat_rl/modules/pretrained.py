@@ -49,6 +49,8 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
+from recat_rl.files import fsync
+
 if TYPE_CHECKING:
     from recat_rl.modules.policy import ChunkedPolicy
 
@@ -67,15 +69,6 @@ TIED = "tied"  # safetensors metadata: {name: stored name} of the names stored o
 class CheckpointError(ValueError):
     """A saved policy or checkpoint is missing, incomplete, corrupt or not the one asked for;
     the message names the file (and the tensor key where one is wrong)."""
-
-
-def fsync(path: str | os.PathLike) -> None:
-    """Flush a file's or a folder's contents (a folder: its entries) to disk."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _view(t: torch.Tensor) -> tuple:

@@ -49,14 +49,13 @@ from typing import NamedTuple
 
 import torch
 
-from recat_rl.data.episodes import write_json_atomic, write_text_atomic  # the atomic writers
+from recat_rl.files import fsync, write_json_atomic, write_text_atomic
 from recat_rl.modules.pretrained import (  # re-exported: the format's names and its error
     CHECKPOINTS,
     CONFIG,
     LATEST,
     CheckpointError,
     find_pretrained,
-    fsync,
     latest_checkpoint,
     read_json,
     read_weights,
