@@ -13,14 +13,6 @@ from recat_rl.envs.count import CountEnv
 from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW
 from recat_rl.envs.timer import TimerEnv
 
-STAGES = {
-    "count": ["scoops", "tool_down", "flower_planted", "count_target"],
-    "timer": ["pot_on_stove", "wait_s", "left_wait", "wait_ok", "pepper_in_pot"],
-    "recall": ["on_plate", "returned", "return_error", "returned_right", "returned_wrong"],
-    "pick_place": ["grasped", "placed"],
-}
-
-
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_make_env_passes_check_env_specs_with_vla_keys(task):
     env = make_env(task, image_size=16)
@@ -33,7 +25,7 @@ def test_make_env_passes_check_env_specs_with_vla_keys(task):
     assert td["is_init"][:, 0].tolist() == [True, False, False]
     assert td["next", "step_count"][:, 0].tolist() == [1, 2, 3]
     assert isinstance(td[0]["language_instruction"], str)
-    for key in [*STAGES[task], "success"]:
+    for key in [*TASKS[task].load().stage_fields, "success"]:
         assert td["next", key].shape == (3, 1)
     env.close()
 
@@ -121,14 +113,14 @@ def test_parallel_env_runs_in_worker_processes():
 @pytest.mark.parametrize("task", ["count", "timer", "pick_place"])
 def test_layout_seed_fixes_the_scene(task):
     names = {"count": "pot_xy", "timer": "stove_xy", "pick_place": "cube_xy"}
-    env = gym.make(TASKS[task], render_images=False, layout_seed=3).unwrapped
+    env = gym.make(TASKS[task].gym_id, render_images=False, layout_seed=3).unwrapped
     try:
         xy = []
         for seed in range(3):
             env.reset(seed=seed)
             xy.append(getattr(env, names[task]).tolist())
         assert xy[0] == xy[1] == xy[2]
-        free = gym.make(TASKS[task], render_images=False).unwrapped
+        free = gym.make(TASKS[task].gym_id, render_images=False).unwrapped
         free.reset(seed=0)
         first = getattr(free, names[task]).tolist()
         free.reset(seed=1)

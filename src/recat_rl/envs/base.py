@@ -1,7 +1,11 @@
 """The shared gymnasium environment of the Panda memory tasks.
 
-Every task is a :class:`PandaTaskEnv` subclass that builds its scene, parses its instruction,
-and updates its stage fields after each control step. The base class fixes the interface:
+Every task is a :class:`PandaTaskEnv` subclass, one module, that owns its whole story: it
+builds its scene, parses its instruction, updates its stage fields after each control step,
+plans its scripted expert (:meth:`PandaTaskEnv.expert_plan`, run by
+:func:`recat_rl.envs.experts.make_expert`) and declares the columns of its stage-wise table
+(:meth:`~recat_rl.envs.stages.StagedTask.stage_columns`, read by evaluation); its entry in
+:data:`recat_rl.envs.registry.TASKS` names it. The base class fixes the interface:
 
 - observation (a ``Dict`` space close to TorchRL's VLA layout): ``observation/image/side`` and
   ``observation/image/wrist`` uint8 ``[3, H, W]`` (``H = W = image_size``, default 64),
@@ -45,7 +49,7 @@ from __future__ import annotations
 import abc
 import string
 import warnings
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -55,16 +59,20 @@ from recat_rl.envs._assets import add_box
 from recat_rl.envs._layout import XY_HIGH, XY_LOW, jitter_layout, sample_layout
 from recat_rl.envs.camera import CAMERAS, side_image, wrist_image
 from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW, HOME, MAX_WIDTH, Panda
+from recat_rl.envs.stages import StagedTask
+
+if TYPE_CHECKING:
+    from recat_rl.envs.experts import Planner
 
 SIM_HZ = 240
 
 
-class PandaTaskEnv(gym.Env, abc.ABC):
+class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
     """Base class of the Panda tasks; see the module docstring for the contract."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 15}
     task: ClassVar[str] = ""
-    stage_fields: ClassVar[dict[str, type]] = {}
+    """the task's short name, its key in :data:`recat_rl.envs.registry.TASKS`"""
     cue_positions: ClassVar[tuple[str, ...]] = ()
     """layout names that stay random under ``layout_seed`` (the memory cue of the task)"""
 
@@ -155,6 +163,11 @@ class PandaTaskEnv(gym.Env, abc.ABC):
     @property
     @abc.abstractmethod
     def success(self) -> bool: ...
+
+    @abc.abstractmethod
+    def expert_plan(self, plan: Planner) -> None:
+        """Append the scripted expert's waypoints for this episode to ``plan`` (called right
+        after ``reset``; read the privileged layout and the parsed instruction)."""
 
     # -- helpers for the tasks ------------------------------------------------------------------
     @property

@@ -23,7 +23,8 @@ expert's mean duration), i.e. ``200 + 160 * N`` steps at 15 Hz.
 
 Stage fields (``info``): ``scoops`` (completed scoops), ``tool_down`` (scoop released on the
 pad), ``flower_planted`` (always False without the flower), ``count_target`` (N),
-``plant_flower`` (whether the instruction has the flower stage), and ``success``.
+``plant_flower`` (whether the instruction has the flower stage), and ``success``. Stage-table
+columns: :meth:`CountEnv.stage_columns`; the expert: :meth:`CountEnv.expert_plan`.
 
 Layout options for ``reset(options=...)``: ``source_xy``, ``pot_xy``, ``pad_xy``, ``flower_xy``
 (each a pair of floats; the rest is random; ``flower_xy`` only with the flower).
@@ -42,6 +43,7 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -49,7 +51,9 @@ import pybullet as p
 
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
+from recat_rl.envs.experts import CLOSED, HOVER, OPEN, Planner
 from recat_rl.envs.instructions import number_word, parse_number
+from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column, uniform
 
 SUPPORTED_COUNTS = range(1, 6)
 XY_LOW, XY_HIGH = (0.35, -0.35), (0.65, 0.35)
@@ -181,3 +185,73 @@ class CountEnv(PandaTaskEnv):
     def success(self) -> bool:
         planted = self.flower_planted or not self.plant_flower
         return bool(planted and self.tool_down and self.scoops == self.count_target)
+
+    def expert_plan(self, plan: Planner) -> None:
+        """N scoop cycles (source -> pot, decision pose over the pot), scoop down, flower to pot
+        (if the instruction has the flower)."""
+        tip = TOOL_HALF[2]  # the scoop's centre sits at the grasp point
+        # Every cycle leaves the source and the pot higher (HOVER + 0.04) than it arrives
+        # (HOVER): the view after a dip or a dump then differs from the view before it, and the
+        # only repeated view with different next moves is the decision pose over the pot (after
+        # scoop k or N).
+        for _ in range(self.count_target):
+            plan.new_cycle()
+            plan.go(*self.source_xy, HOVER, CLOSED, 18)
+            plan.go(*self.source_xy, SOURCE_TOP + 0.015 + tip, CLOSED, 10)
+            plan.go(*self.source_xy, HOVER + 0.04, CLOSED, 10)
+            plan.go(*self.pot_xy, HOVER, CLOSED, 18)
+            plan.go(*self.pot_xy, POT_HEIGHT + 0.03 + tip, CLOSED, 8)
+            plan.go(*self.pot_xy, HOVER + 0.04, CLOSED, 10, label="decision")
+        plan.new_cycle()
+        plan.place(self.pad_xy, 0.008 + tip + 0.008)
+        if not self.plant_flower:
+            return
+        plan.pick(self.flower_xy, FLOWER_HALF[2])
+        plan.place(self.pot_xy, POT_HEIGHT + FLOWER_HALF[2] + 0.01)
+        plan.go(*self.pot_xy, HOVER, OPEN, 4)
+
+    @classmethod
+    def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
+        """The paper's *Plant* columns (its names in brackets): ``scoops_none`` no scoop
+        ["0 scoops"], ``scoops_under`` 1 .. N-1 scoops ["1 scoop"], ``scoops_exact`` N scoops
+        ["2 scoops"], ``scoops_over`` more than N ["3 or more"] (mutually exclusive, by the
+        scoops made before the episode ended; together every rollout), ``tool_down`` (the scoop
+        was put on the pad), ``flower_planted`` (only when some episode's instruction has the
+        flower stage, field ``plant_flower``, True if absent) and ``success`` (exactly N scoops,
+        tool down, flower planted if instructed; the paper merges the last two because its
+        flower is only planted after the scoops). The labels name N when every episode has the
+        same one; with N = 1 there is no ``scoops_under``.
+
+        Examples:
+            >>> episodes = [{"scoops": 2, "tool_down": True, "flower_planted": True,
+            ...              "count_target": 2}]
+            >>> [c.label for c in CountEnv.stage_columns(episodes)][:4]
+            ['0 scoops', '1 scoop', '2 scoops', '3 or more']
+            >>> [c.counts(episodes[0], True) for c in CountEnv.stage_columns(episodes)]
+            [False, False, True, False, True, True, True]
+            >>> short = [{**episodes[0], "flower_planted": False, "plant_flower": False}]
+            >>> [c.key for c in CountEnv.stage_columns(short)][-2:]
+            ['tool_down', 'success']
+        """
+        n = uniform(episodes, "count_target")
+        if n is None:
+            under, exact, over = "fewer than N scoops", "N scoops", "more than N scoops"
+        else:
+            n = int(n)
+            under = "1 scoop" if n == 2 else f"1-{n - 1} scoops"
+            exact = f"{n} scoop" + ("s" if n > 1 else "")
+            over = f"{n + 1} or more"
+        columns = [
+            StageColumn("scoops_none", "0 scoops", lambda s, _: s["scoops"] == 0),
+            StageColumn("scoops_under", under, lambda s, _: 1 <= s["scoops"] < s["count_target"]),
+            StageColumn("scoops_exact", exact, lambda s, _: s["scoops"] == s["count_target"]),
+            StageColumn("scoops_over", over, lambda s, _: s["scoops"] > s["count_target"]),
+            field_column("tool_down", "scoop put down"),
+            field_column("flower_planted", "flower planted"),
+            success_column(),
+        ]
+        if n == 1:  # 1 .. N-1 scoops is no column
+            columns = [c for c in columns if c.key != "scoops_under"]
+        if not any(e.get("plant_flower", True) for e in episodes):
+            columns = [c for c in columns if c.key != "flower_planted"]
+        return columns

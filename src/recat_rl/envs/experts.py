@@ -1,6 +1,7 @@
 """Scripted experts with privileged state: joint-space waypoint plans solved by IK.
 
-An expert reads the task's privileged layout (object positions, the instruction's count or
+Each task plans its own expert (:meth:`~recat_rl.envs.base.PandaTaskEnv.expert_plan`, with the
+:class:`Planner` of this module); :func:`make_expert` runs it. An expert reads the task's privileged layout (object positions, the instruction's count or
 duration) right after ``reset`` and plans a list of :class:`Waypoint` s: a grasp-point position
 (the gripper pointing down), a gripper width and a duration in control steps. Each waypoint is
 turned into joint targets by :meth:`~recat_rl.envs.robot.Panda.solve_ik` (deterministic: every
@@ -29,7 +30,6 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,26 +151,14 @@ class ScriptedExpert:
         return action.astype(np.float32)
 
 
-PLANS: dict[str, Callable[[PandaTaskEnv, Planner], None]] = {}
-
-
-def register_plan(task: str):
-    """Decorator: register the plan builder of ``task``."""
-
-    def wrap(fn):
-        PLANS[task] = fn
-        return fn
-
-    return wrap
-
-
 def make_expert(env, seed: int | None = None) -> ScriptedExpert:
-    """The scripted expert for ``env`` (a task env or a wrapper of one), right after ``reset``."""
-    import recat_rl.envs.plans  # noqa: F401  (registers the task plans)
-
-    base = env.unwrapped
-    if base.task not in PLANS:
-        raise ValueError(f"env: no expert for task {base.task!r}; known: {sorted(PLANS)}")
+    """The scripted expert for ``env`` (a task env or a wrapper of one), right after ``reset``:
+    the waypoints of its task's :meth:`~recat_rl.envs.base.PandaTaskEnv.expert_plan`."""
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, PandaTaskEnv):
+        raise ValueError(
+            f"env: expected a Panda task env (PandaTaskEnv), got {type(base).__name__}"
+        )
     planner = Planner(np.random.default_rng(seed), rate=base.control_hz / PLAN_HZ)
-    PLANS[base.task](base, planner)
+    base.expert_plan(planner)
     return ScriptedExpert(base, planner.points)

@@ -5,7 +5,9 @@ it. The episode ends when the cube is released resting on the target (success).
 
 Instruction: ``"put the blue cube on the green target"``. Default episode limit: 150 steps.
 
-Stage fields (``info``): ``grasped`` (the cube has been held), ``placed``, and ``success``.
+Stage fields (``info``): ``grasped`` (the cube has been held), ``placed``, and ``success``;
+stage-table columns: :meth:`PickPlaceEnv.stage_columns`; the expert:
+:meth:`PickPlaceEnv.expert_plan`.
 Layout options for ``reset(options=...)``: ``cube_xy``, ``target_xy``.
 
 Examples:
@@ -18,11 +20,14 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
 from recat_rl.envs.base import PandaTaskEnv
+from recat_rl.envs.experts import HOVER, OPEN, Planner
+from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column
 
 CUBE_HALF = 0.02
 TARGET_HALF, TARGET_TOP = 0.05, 0.008
@@ -82,3 +87,19 @@ class PickPlaceEnv(PandaTaskEnv):
     @property
     def success(self) -> bool:
         return self.placed
+
+    def expert_plan(self, plan: Planner) -> None:
+        """Cube to the target."""
+        plan.pick(self.cube_xy, CUBE_HALF)
+        plan.place(self.target_xy, TARGET_TOP + CUBE_HALF + 0.004)
+        plan.go(*self.target_xy, HOVER, OPEN, 4)
+
+    @classmethod
+    def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
+        """``grasped``, ``success`` (placed on the target).
+
+        Examples:
+            >>> [c.label for c in PickPlaceEnv.stage_columns([])]
+            ['cube grasped', 'placed (success)']
+        """
+        return [field_column("grasped", "cube grasped"), success_column("placed (success)")]

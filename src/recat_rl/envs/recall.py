@@ -12,7 +12,8 @@ limit: 20 s (300 steps at 15 Hz).
 Stage fields (``info``): ``on_plate`` (the sponge was released on the plate), ``returned``
 (released off the plate after that), ``return_error`` (m, distance from the start at the
 return; -1 before), ``returned_right`` / ``returned_wrong`` (within / beyond ``radius``), and
-``success``.
+``success``. Stage-table columns: :meth:`RecallEnv.stage_columns`; the expert:
+:meth:`RecallEnv.expert_plan`.
 
 Layout options for ``reset(options=...)``: ``start_xy``, ``plate_xy``.
 
@@ -26,12 +27,15 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
+from recat_rl.envs.experts import HOVER, OPEN, Planner
+from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column
 
 SPONGE_HALF = (0.03, 0.02, 0.015)
 PLATE_RADIUS, PLATE_HEIGHT = 0.07, 0.01
@@ -115,3 +119,32 @@ class RecallEnv(PandaTaskEnv):
     @property
     def success(self) -> bool:
         return bool(self.returned and self.return_error <= self.radius)
+
+    def expert_plan(self, plan: Planner) -> None:
+        """Sponge to the plate, release, pick it again, back to the start."""
+        z = SPONGE_HALF[2]
+        plan.pick(self.start_xy, z)
+        plan.place(self.plate_xy, PLATE_HEIGHT + z + 0.004)
+        # lifting it off the plate (higher than on the way in): the same view whatever the
+        # start (grasping it where it rests, 4 mm below the release height, so that the view
+        # differs from the one right after the release)
+        plan.pick(self.plate_xy, PLATE_HEIGHT + z, lift_label="decision", lift=HOVER + 0.04)
+        # arrive higher than the first lift off the start, so that the two views differ
+        plan.place(self.start_xy, z + 0.004, approach=HOVER + 0.04)
+        plan.go(*self.start_xy, HOVER, OPEN, 4)
+
+    @classmethod
+    def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
+        """The paper's *Sponge* columns (its names in brackets): ``on_plate`` ["Pick sponge,
+        put on plate"], ``returned_wrong`` ["Returned to wrong position"], ``success``
+        ["Returned to same position / Success"].
+
+        Examples:
+            >>> [c.key for c in RecallEnv.stage_columns([])]
+            ['on_plate', 'returned_wrong', 'success']
+        """
+        return [
+            field_column("on_plate", "sponge on plate"),
+            field_column("returned_wrong", "returned to wrong position"),
+            success_column("returned to same position (success)"),
+        ]

@@ -14,7 +14,8 @@ durations of 2, 3 or 4 whole seconds are supported. Default episode limit:
 
 Stage fields (``info``): ``pot_on_stove``, ``wait_s`` (seconds waited so far, final once the
 wait ended), ``left_wait``, ``wait_early`` / ``wait_late`` (left before / after the window),
-``wait_ok``, ``pepper_in_pot``, ``wait_target`` (T), and ``success``.
+``wait_ok``, ``pepper_in_pot``, ``wait_target`` (T), and ``success``. Stage-table columns:
+:meth:`TimerEnv.stage_columns`; the expert: :meth:`TimerEnv.expert_plan`.
 
 Layout options for ``reset(options=...)``: ``stove_xy``, ``pot_xy``, ``pepper_xy``.
 
@@ -28,13 +29,16 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
+from recat_rl.envs.experts import CLOSED, HOVER, OPEN, Planner
 from recat_rl.envs.instructions import number_word, parse_number
+from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column, uniform
 
 SUPPORTED_SECONDS = range(2, 5)
 STOVE_HALF = 0.06
@@ -160,3 +164,39 @@ class TimerEnv(PandaTaskEnv):
     def success(self) -> bool:
         stage = self.stage()
         return bool(stage["pot_on_stove"] and stage["wait_ok"] and self.pepper_in_pot)
+
+    def expert_plan(self, plan: Planner) -> None:
+        """Pot to the stove, keep still for T (label ``"wait"``), pepper into the pot."""
+        plan.pick(self.pot_xy, POT_HEIGHT / 2)
+        stove_z = STOVE_TOP + POT_HEIGHT / 2 + 0.004
+        plan.go(*self.stove_xy, HOVER, CLOSED, 18)
+        plan.go(*self.stove_xy, stove_z, CLOSED, 10)
+        plan.go(*self.stove_xy, stove_z, OPEN, 3)
+        # the wait starts at the release (end of opening) and ends ~3 steps into the next move
+        plan.hold(self.steps(self.wait_target) - round(4 * plan.rate), label="wait")
+        plan.pick(self.pepper_xy, PEPPER_HALF[2])
+        pot_top = STOVE_TOP + POT_HEIGHT
+        plan.place(self.stove_xy, pot_top + PEPPER_HALF[2] + 0.01)
+        plan.go(*self.stove_xy, HOVER, OPEN, 4)
+
+    @classmethod
+    def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
+        """The paper's *Pot timer* columns (its names in brackets): ``pot_on_stove``,
+        ``wait_early`` ["No wait": left the wait before the window], ``wait_late`` ["Wrong
+        wait": left after the window, or still waiting past it], ``wait_ok`` ["~30 s wait",
+        labelled with T when every episode has the same one], ``pepper_in_pot``, ``success``.
+
+        Examples:
+            >>> [c.label for c in TimerEnv.stage_columns([{"wait_target": 3.0}])][3]
+            '≈3 s wait'
+        """
+        t = uniform(episodes, "wait_target")
+        wait = "correct wait" if t is None else f"≈{float(t):g} s wait"
+        return [
+            field_column("pot_on_stove", "pot on stove"),
+            field_column("wait_early", "no wait (left early)"),
+            field_column("wait_late", "wrong wait (late)"),
+            field_column("wait_ok", wait),
+            field_column("pepper_in_pot", "pepper in the pot"),
+            success_column(),
+        ]

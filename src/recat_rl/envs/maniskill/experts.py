@@ -1,8 +1,10 @@
 """Scripted experts of ReCAT's ManiSkill tasks, from privileged state (no motion planning).
 
-An expert reads the task's layout (zone centres, the cube's start) and parameter (N, T) right
-after ``reset`` and plans a list of :class:`Target` s: a TCP position, a gripper command and a
-number of steps to hold once reached. At every step it emits the ``pd_ee_delta_pos`` action
+Each task plans its own expert (``expert_plan(rng)`` of the classes in
+:mod:`recat_rl.envs.maniskill.tasks`, with the helpers of this module): it reads the task's
+layout (zone centres, the cube's start) and parameter (N, T) right after ``reset`` and returns
+a list of :class:`Target` s: a TCP position, a gripper command and a number of steps to hold
+once reached. At every step it emits the ``pd_ee_delta_pos`` action
 
     a_t = (clip(gain * (p* - p_t), -1, 1), g*),
 
@@ -22,12 +24,9 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-
-from recat_rl.envs.maniskill.tasks import CUBE_HALF, TOUCH_Z, CountTask, RecallTask, TimerTask
 
 HOVER = 0.15  # TCP height for moves between zones
 OPEN, CLOSED = 1.0, -1.0
@@ -71,76 +70,26 @@ class ManiSkillExpert:
         return np.append(move, target.grip).astype(np.float32)
 
 
-def _xy(task, name: str) -> tuple[float, float]:
-    x, y = task.xy(name)[0].tolist()
-    return x, y
-
-
-def _touch(plan: list[Target], xy, grip: float, hold: int = 0) -> None:
+def touch(plan: list[Target], xy, grip: float, z: float, hold: int = 0) -> None:
+    """Append the targets that touch ``xy`` from above: hover, down to height ``z`` (held
+    ``hold`` steps), hover."""
     plan.append(Target((*xy, HOVER), grip, tol=0.02))
-    plan.append(Target((*xy, TOUCH_Z - 0.02), grip, hold))
+    plan.append(Target((*xy, z), grip, hold))
     plan.append(Target((*xy, HOVER), grip, tol=0.02))
 
 
-def _count(task: CountTask, rng: np.random.Generator) -> list[Target]:
-    plan: list[Target] = []
-    for _ in range(task.count_target):
-        _touch(plan, _xy(task, "source"), CLOSED, _jitter(rng, 2))
-        _touch(plan, _xy(task, "pot"), CLOSED, _jitter(rng, 2))
-    _touch(plan, _xy(task, "rest"), CLOSED)
-    return plan
-
-
-def _timer(task: TimerTask, rng: np.random.Generator) -> list[Target]:
-    plan: list[Target] = []
-    stove = _xy(task, "stove")
-    plan.append(Target((*stove, HOVER), CLOSED, _jitter(rng, 2), tol=0.02))
-    # the wait starts at the first touch and runs while the TCP stays put
-    plan.append(
-        Target((*stove, TOUCH_Z - 0.02), CLOSED, round(task.wait_target * task.control_freq))
-    )
-    plan.append(Target((*stove, HOVER), CLOSED, tol=0.02))
-    _touch(plan, _xy(task, "pepper"), CLOSED)
-    return plan
-
-
-def _recall(task: RecallTask, rng: np.random.Generator) -> list[Target]:
-    plan: list[Target] = []
-    grasp_z = CUBE_HALF - 0.005
-
-    def carry(src, dst) -> None:
-        plan.append(Target((*src, HOVER), OPEN, tol=0.02))
-        plan.append(Target((*src, grasp_z), OPEN, _jitter(rng, 2), tol=0.005))
-        plan.append(Target((*src, grasp_z), CLOSED, 6, tol=0.02))
-        plan.append(Target((*src, HOVER), CLOSED, tol=0.02))
-        plan.append(Target((*dst, HOVER), CLOSED, _jitter(rng, 2), tol=0.01))
-        plan.append(Target((*dst, grasp_z + 0.01), CLOSED, tol=0.005))
-        plan.append(Target((*dst, grasp_z + 0.01), OPEN, 6, tol=0.02))
-        plan.append(Target((*dst, HOVER), OPEN, tol=0.02))
-
-    start, plate = _xy(task, "start"), _xy(task, "plate")
-    carry(start, plate)
-    carry(plate, start)
-    return plan
-
-
-def _jitter(rng: np.random.Generator, steps: int) -> int:
+def jitter(rng: np.random.Generator, steps: int) -> int:
+    """``steps`` scaled by a factor ``clip(N(1, 0.15), 0.7, 1.4)`` drawn from ``rng``."""
     return round(steps * float(np.clip(rng.normal(1.0, 0.15), 0.7, 1.4)))
-
-
-PLANS: dict[type, Callable[[object, np.random.Generator], list[Target]]] = {
-    CountTask: _count,
-    TimerTask: _timer,
-    RecallTask: _recall,
-}
 
 
 def make_expert(env, seed: int | None = None) -> ManiSkillExpert:
     """The scripted expert of ``env`` (a :class:`~recat_rl.envs.maniskill.env.ManiSkillEnv`
     or a ManiSkill task), right after ``reset``."""
     task = env.unwrapped
-    plan = PLANS.get(type(task))
-    if plan is None:
-        known = sorted(c.__name__ for c in PLANS)
-        raise ValueError(f"env: no expert for {type(task).__name__}; known: {known}")
-    return ManiSkillExpert(task, plan(task, np.random.default_rng(seed)))
+    if not callable(getattr(task, "expert_plan", None)):
+        raise ValueError(
+            f"env: no expert for {type(task).__name__}; ReCAT's ManiSkill tasks (RecatCount-v1, "
+            "RecatTimer-v1, RecatRecall-v1) have one"
+        )
+    return ManiSkillExpert(task, task.expert_plan(np.random.default_rng(seed)))

@@ -58,6 +58,8 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
 from recat_rl.envs.instructions import parse_number
+from recat_rl.envs.maniskill.experts import CLOSED, HOVER, OPEN, Target, jitter, touch
+from recat_rl.envs.stages import StagedTask
 
 ZONE_HALF = 0.04
 TOUCH_Z = 0.05
@@ -85,13 +87,15 @@ def sample_layout(count: int, n: int, device) -> torch.Tensor:
     return xy
 
 
-class ReCATTask(BaseEnv, abc.ABC):
-    """Base of the ReCAT ManiSkill tasks: table scene, Panda, zones, stage bookkeeping."""
+class ReCATTask(BaseEnv, StagedTask, abc.ABC):
+    """Base of the ReCAT ManiSkill tasks: table scene, Panda, zones, stage bookkeeping; each
+    task holds its stage fields, its stage-table columns (the default of
+    :class:`~recat_rl.envs.stages.StagedTask`: its boolean fields, then success) and its
+    expert's plan (:meth:`expert_plan`)."""
 
     SUPPORTED_ROBOTS: ClassVar[list[str]] = ["panda_wristcam"]
     SUPPORTED_REWARD_MODES: ClassVar[tuple[str, ...]] = ("sparse", "none")
     camera_keys: ClassVar[dict[str, str]] = {"side": "side", "hand_camera": "wrist"}
-    stage_fields: ClassVar[dict[str, type]] = {}
     takes_instruction: ClassVar[bool] = True
     zones: ClassVar[dict[str, tuple[float, float, float, float]]] = {}  # name -> rgba
     default_instruction: ClassVar[str] = ""
@@ -129,6 +133,11 @@ class ReCATTask(BaseEnv, abc.ABC):
     @abc.abstractmethod
     def stage(self) -> dict[str, torch.Tensor]:
         """The stage fields, ``[num_envs]`` each."""
+
+    @abc.abstractmethod
+    def expert_plan(self, rng: np.random.Generator) -> list[Target]:
+        """The scripted expert's targets for the episode just reset (one scene; see
+        :mod:`recat_rl.envs.maniskill.experts`), with its hold durations drawn from ``rng``."""
 
     # -- scene ----------------------------------------------------------------------------------
     @property
@@ -191,6 +200,11 @@ class ReCATTask(BaseEnv, abc.ABC):
     def xy(self, name: str) -> torch.Tensor:
         """The table position ``[num_envs, 2]`` of a zone or object start."""
         return self.layout[:, self.layout_names().index(name)]
+
+    def expert_xy(self, name: str) -> tuple[float, float]:
+        """The table position of a zone or object start in the first scene (for the expert)."""
+        x, y = self.xy(name)[0].tolist()
+        return x, y
 
     def touching(self, name: str) -> torch.Tensor:
         """Whether the TCP touches zone ``name`` (see the module docstring), ``[num_envs]``."""
@@ -267,6 +281,15 @@ class CountTask(ReCATTask):
         target = torch.full_like(self.scoops, self.count_target)
         return {"scoops": self.scoops.clone(), "count_target": target, "finished": self.finished}
 
+    def expert_plan(self, rng: np.random.Generator) -> list[Target]:
+        """N touches of the source then the pot, then a touch of the rest zone."""
+        plan: list[Target] = []
+        for _ in range(self.count_target):
+            touch(plan, self.expert_xy("source"), CLOSED, TOUCH_Z - 0.02, jitter(rng, 2))
+            touch(plan, self.expert_xy("pot"), CLOSED, TOUCH_Z - 0.02, jitter(rng, 2))
+        touch(plan, self.expert_xy("rest"), CLOSED, TOUCH_Z - 0.02)
+        return plan
+
 
 @register_env("RecatTimer-v1", max_episode_steps=310)
 class TimerTask(ReCATTask):
@@ -336,6 +359,18 @@ class TimerTask(ReCATTask):
             "finished": self.finished.clone(),
             "wait_target": torch.full_like(wait, self.wait_target),
         }
+
+    def expert_plan(self, rng: np.random.Generator) -> list[Target]:
+        """Touch the stove and stay there exactly ``T * control_freq`` steps, touch the pepper."""
+        plan: list[Target] = []
+        stove = self.expert_xy("stove")
+        plan.append(Target((*stove, HOVER), CLOSED, jitter(rng, 2), tol=0.02))
+        # the wait starts at the first touch and runs while the TCP stays put
+        wait = round(self.wait_target * self.control_freq)
+        plan.append(Target((*stove, TOUCH_Z - 0.02), CLOSED, wait))
+        plan.append(Target((*stove, HOVER), CLOSED, tol=0.02))
+        touch(plan, self.expert_xy("pepper"), CLOSED, TOUCH_Z - 0.02)
+        return plan
 
 
 @register_env("RecatRecall-v1", max_episode_steps=300)
@@ -427,6 +462,26 @@ class RecallTask(ReCATTask):
             "returned_right": success,
             "returned_wrong": fail,
         }
+
+    def expert_plan(self, rng: np.random.Generator) -> list[Target]:
+        """Carry the cube from its start to the plate, release it, carry it back."""
+        plan: list[Target] = []
+        grasp_z = CUBE_HALF - 0.005
+
+        def carry(src, dst) -> None:
+            plan.append(Target((*src, HOVER), OPEN, tol=0.02))
+            plan.append(Target((*src, grasp_z), OPEN, jitter(rng, 2), tol=0.005))
+            plan.append(Target((*src, grasp_z), CLOSED, 6, tol=0.02))
+            plan.append(Target((*src, HOVER), CLOSED, tol=0.02))
+            plan.append(Target((*dst, HOVER), CLOSED, jitter(rng, 2), tol=0.01))
+            plan.append(Target((*dst, grasp_z + 0.01), CLOSED, tol=0.005))
+            plan.append(Target((*dst, grasp_z + 0.01), OPEN, 6, tol=0.02))
+            plan.append(Target((*dst, HOVER), OPEN, tol=0.02))
+
+        start, plate = self.expert_xy("start"), self.expert_xy("plate")
+        carry(start, plate)
+        carry(plate, start)
+        return plan
 
 
 TASKS: dict[str, type[ReCATTask]] = {
