@@ -1,6 +1,9 @@
 """Memory cells against TorchRL's GRUModule / LSTMModule and a bare ``nn.GRUCell``.
 
-Every rule is built at GRUModule's parameter count (``param_budget``). Measured per width
+Every rule is built with its class's example options at the width
+(:meth:`~recat_rl.nn.mixers.base.Mixer.example_options_at`: Mamba heads of 16 at width 64,
+where heads of 32 cannot get within 5%, and of 64 at 256), its width option matched to
+GRUModule's parameter count (``param_budget``). Measured per width
 (64, 256) and batch (1, 16), on CPU without gradients:
 
 * ``step_us_t10`` / ``step_us_t4000``: one sequential-mode call with the tensordict in and out
@@ -36,22 +39,9 @@ from torchrl.modules import set_recurrent_mode
 
 from _common import write_results
 from recat_rl.modules import MemoryCell, make_memory_cell
-from recat_rl.nn import count_parameters
+from recat_rl.nn import count_parameters, mixer_class
 
 RULES = ("mamba2", "mamba3", "gated_deltanet", "gated_deltanet2", "attention")
-
-
-def layout(rule: str, width: int) -> dict:
-    """Each rule's layout; its width option is then matched to GRUModule's parameter count
-    (Mamba heads of 16 at width 64, where heads of 32 cannot get within 5%)."""
-    head = 16 if width < 128 else 32
-    return {
-        "mamba2": dict(d_state=head, head_dim=head),
-        "mamba3": dict(d_state=head, head_dim=head),
-        "gated_deltanet": dict(num_heads=4),
-        "gated_deltanet2": dict(num_heads=4),
-        "attention": dict(num_heads=4, max_context=1024),
-    }[rule]
 
 
 def grid_gb(cell, batch: int, T: int) -> float:
@@ -222,9 +212,8 @@ def main() -> None:
             budget = count_parameters(gru)
             cells = {"GRUModule": gru, "LSTMModule": make_memory_cell("lstm", width, **KEYS)}
             for rule in args.rules.split(","):
-                cells[rule] = make_memory_cell(
-                    rule, width, param_budget=budget, **layout(rule, width), **KEYS
-                )
+                options = mixer_class(rule).example_options_at(width)
+                cells[rule] = make_memory_cell(rule, width, param_budget=budget, **options, **KEYS)
             for batch in map(int, args.batches.split(",")):
                 group = measure_group(cells, width, batch, args)
                 rows += group

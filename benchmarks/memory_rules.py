@@ -28,11 +28,16 @@ import math
 import torch
 
 from _common import RESULTS, write_results
-from recat_rl.nn import MIXERS, build_mixer, count_parameters
-from recat_rl.nn.mixers.selfcheck import DEFAULT_OPTIONS, median_time, rule_backends, step_loop
+from recat_rl.nn import MIXERS, build_mixer, count_parameters, mixer_class
+from recat_rl.nn.mixers.selfcheck import median_time, rule_backends, step_loop
 
 D_MODEL = 256
 LONG_T = 16_384
+
+
+def options(rule: str) -> dict:
+    """The rule's example options at :data:`D_MODEL` (its class's ``example_options_at``)."""
+    return mixer_class(rule).example_options_at(D_MODEL)
 
 
 def max_rel(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -60,7 +65,7 @@ def state_errors(s, ref) -> dict[str, float]:
 @torch.inference_mode()
 def long_sequence_accuracy(rule: str, T: int) -> dict:
     """Chunked vs step (float32) and both vs float64 chunked, over ``T`` steps of one row."""
-    mixer = build_mixer(rule, D_MODEL, **DEFAULT_OPTIONS[rule]).eval()
+    mixer = build_mixer(rule, D_MODEL, **options(rule)).eval()
     x = torch.randn(1, T, D_MODEL)
     y_c, s_c = mixer(x)
     state = mixer.init_state(1)
@@ -110,13 +115,13 @@ def main() -> None:
     lengths = (256, 1024) if args.quick else (256, 1024, 4096)
     repeats = 3 if args.quick else 5
 
-    budget = count_parameters(build_mixer("mamba2", D_MODEL, **DEFAULT_OPTIONS["mamba2"]))
+    budget = count_parameters(build_mixer("mamba2", D_MODEL, **options("mamba2")))
     rows, timing_from = [], "this run"
     if args.accuracy_only:
         previous = json.loads((RESULTS / "memory_rules.json").read_text())
         rows, timing_from = previous["rows"], f"an earlier run, on {previous['machine']}"
     for rule in () if args.accuracy_only else MIXERS:
-        opts = dict(DEFAULT_OPTIONS[rule])
+        opts = options(rule)
         mixer = build_mixer(rule, D_MODEL, param_budget=budget, **opts).eval()
         step_us = {t: step_latency_us(mixer, t, 50) for t in (10, 1000, 4000)}
         for T in lengths:
@@ -164,7 +169,7 @@ def main() -> None:
         {
             "d_model": D_MODEL,
             "param_budget": budget,
-            "options": DEFAULT_OPTIONS,
+            "options": {rule: options(rule) for rule in MIXERS},
             "backends": rule_backends(),
             "quick": args.quick,
             "timing_rows_measured_in": timing_from,

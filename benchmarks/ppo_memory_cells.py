@@ -26,9 +26,7 @@ import torch
 from _common import write_results
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from ppo_memory_cells import train
-
-CELLS = ["mlp", "lstm", "gru", "mamba2", "mamba3", "gated_deltanet", "gated_deltanet2", "attention"]
+from ppo_memory_cells import CELLS, train
 
 
 def main() -> None:

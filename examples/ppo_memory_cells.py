@@ -35,15 +35,10 @@ from torchrl.objectives.value import GAE
 
 from recat_rl.envs.cue_recall import CueRecallEnv
 from recat_rl.modules import make_memory_cell
-from recat_rl.nn import count_parameters
+from recat_rl.nn import MIXERS, count_parameters, mixer_class
 
-CELL_OPTIONS = {  # small layouts; the width option is then matched to the parameter budget
-    "mamba2": dict(d_state=16, head_dim=8),
-    "mamba3": dict(d_state=16, head_dim=4),
-    "gated_deltanet": dict(num_heads=2),
-    "gated_deltanet2": dict(num_heads=2),
-    "attention": dict(num_heads=2, max_context=32),
-}
+CELLS = list(dict.fromkeys(["mlp", "lstm", "gru", *MIXERS]))
+"""the ``--cell`` choices: no memory, TorchRL's LSTMModule and GRUModule, every update rule"""
 
 
 def build_cell(kind: str, width: int):
@@ -59,7 +54,9 @@ def build_cell(kind: str, width: int):
             range(width, 4 * width), key=lambda h: abs(3 * (width * h + h * h + 2 * h) - budget)
         )
         return make_memory_cell("gru", width, hidden_size=hidden, **keys)
-    return make_memory_cell(kind, width, param_budget=budget, **CELL_OPTIONS[kind], **keys)
+    # the rule's example layout at this width; its width option is matched to the budget
+    options = mixer_class(kind).example_options_at(width)
+    return make_memory_cell(kind, width, param_budget=budget, **options, **keys)
 
 
 def build_agent(kind: str, width: int, num_cues: int):
@@ -167,7 +164,7 @@ def train(
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cell", default="mamba2")
+    p.add_argument("--cell", default="mamba2", choices=CELLS)
     p.add_argument("--frames", type=int, default=60_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-cues", type=int, default=2)

@@ -6,19 +6,13 @@ import pytest
 import torch
 
 from conftest import rel_rms, step_loop
-from recat_rl.nn import MIXERS, build_mixer, count_parameters
+from recat_rl.nn import MIXERS, build_mixer, count_parameters, mixer_class
 
 D = 32
-SMALL = {
-    "mamba2": dict(d_state=16, head_dim=16),
-    "mamba3": dict(d_state=16, head_dim=16),
-    "gated_deltanet": dict(num_heads=2),
-    "gated_deltanet2": dict(num_heads=2),
-    "attention": dict(num_heads=2, max_context=128),
-    "lstm": dict(hidden_size=24),
-    "gru": dict(hidden_size=24),
-}
 RULES = sorted(MIXERS)
+#: every rule's example options at width D, from its class (a new rule is covered by declaring
+#: them in its mixer)
+SMALL = {rule: mixer_class(rule).example_options_at(D) for rule in RULES}
 
 
 def make(rule, dtype=torch.float32):
@@ -26,9 +20,20 @@ def make(rule, dtype=torch.float32):
 
 
 def test_every_rule_is_registered_and_builds():
-    assert set(SMALL) == set(MIXERS)
     for rule in RULES:
         assert make(rule).rule == rule
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_every_rule_builds_its_example_options_at_every_declared_width(rule):
+    cls = mixer_class(rule)
+    assert cls.example_options, f"{rule}: no example_options"
+    for width, options in cls.example_options.items():
+        assert build_mixer(rule, width, **options).d_model == width
+        assert cls.example_options_at(width) == options
+        assert cls.example_options_at(width + 1) == options  # a width between two: the lower
+    smallest = min(cls.example_options)
+    assert cls.example_options_at(1) == cls.example_options[smallest]
 
 
 @pytest.mark.parametrize("rule", RULES)
@@ -134,9 +139,8 @@ def test_state_accumulates_in_float32_for_low_precision_input():
 
 def test_selfcheck_runs_every_registered_rule(capsys):
     """``recat-rl rules`` (and benchmarks/memory_rules.py) cover every rule in MIXERS."""
-    from recat_rl.nn.mixers.selfcheck import DEFAULT_OPTIONS, main
+    from recat_rl.nn.mixers.selfcheck import main
 
-    assert set(DEFAULT_OPTIONS) == set(MIXERS)
     assert main(["--d-model", "64", "--T", "20", "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert all(rule in out for rule in MIXERS) and "all rules agree" in out

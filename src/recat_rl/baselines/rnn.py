@@ -6,6 +6,26 @@
 reset times of the batch (rows that reset at a boundary start from zeros there), so resets are
 exact. State: ``"h" [hidden_size]`` (and ``"c" [hidden_size]`` for the LSTM).
 
+"lstm" (and likewise "gru") names four things, one per entry point; they never meet, since each
+entry point has its own namespace:
+
+==================================  ===========================================================
+name given to                       builds
+==================================  ===========================================================
+``make_memory_cell("lstm", d)``     TorchRL's own :class:`~torchrl.modules.LSTMModule` (one
+                                    layer, ``hidden_size`` default ``d``): the reference cell of
+                                    the PPO example and ``benchmarks/memory_cells.py``; every
+                                    other name gives a ``MemoryCell`` of that update rule
+``build_mixer("lstm", d)``          :class:`LSTMMixer` (this module): ``torch.nn.LSTM`` under the
+(update rule, ``recat_rl.nn``)      mixer contract, one block of a ``MemoryStack``; registered
+                                    by ``import recat_rl.baselines``
+memory kind ``"lstm"``              the paper's LSTM baseline memory: a ``MemoryStack`` of
+(``PolicyConfig.memory``)           ``num_blocks`` :class:`LSTMMixer` blocks of the preset's
+                                    width with its FFN (``recat_rl.modules.memory``)
+method ``"lstm"`` (``METHODS``,     the policy whose memory kind is ``"lstm"``; the name the
+``recat-rl bench``, results files)  results files and the study tables use
+==================================  ===========================================================
+
 Examples:
     >>> import torch
     >>> lstm = LSTMMixer(16, hidden_size=24)
@@ -19,6 +39,7 @@ Examples:
 from __future__ import annotations
 
 import itertools
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict
@@ -29,6 +50,7 @@ from recat_rl.nn.mixers.base import Mixer, StateShapes
 
 class _RNNMixer(Mixer):
     width_option = "hidden_size"
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {32: dict(hidden_size=24), 64: {}}
     rnn_class: type[nn.RNNBase]
     state_names: tuple[str, ...]
 

@@ -22,6 +22,8 @@ Examples:
 
 from __future__ import annotations
 
+from typing import Any, ClassVar
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
@@ -40,6 +42,11 @@ class CausalAttention(Mixer):
 
     rule = "attention"
     width_option = "head_dim"
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {
+        32: dict(num_heads=2, max_context=128),
+        64: dict(num_heads=4, max_context=1024),
+        256: dict(num_heads=8, max_context=4096),
+    }
 
     def __init__(
         self,

@@ -16,6 +16,7 @@ bad input fails the same way for every rule.
 from __future__ import annotations
 
 import abc
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict
@@ -47,6 +48,30 @@ class Mixer(nn.Module, abc.ABC):
     rule: str = "abstract"
     #: the int constructor option that scales the parameter count (used by ``match_width``)
     width_option: str = "d_inner"
+
+    #: example constructor options by model width ``{d_model: options}``: a layout that builds
+    #: at that width (the width option then matched to a parameter budget where one is given).
+    #: The mixer contract tests, ``recat-rl rules``, the PPO example and the benchmarks build
+    #: every rule with :meth:`example_options_at`, so a new rule declares them here and nowhere
+    #: else.
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {}
+
+    @classmethod
+    def example_options_at(cls, d_model: int) -> dict[str, Any]:
+        """The :attr:`example_options` of the largest width not above ``d_model`` (of the
+        smallest width when ``d_model`` is below them all), as a new dict.
+
+        Examples:
+            >>> from recat_rl.nn import mixer_class
+            >>> Mamba2 = mixer_class("mamba2")
+            >>> Mamba2.example_options_at(32), Mamba2.example_options_at(1024)
+            ({'d_state': 16, 'head_dim': 8}, {'d_state': 64, 'head_dim': 64})
+        """
+        if not cls.example_options:
+            raise ValueError(f"{cls.__name__}: declares no example_options {{d_model: options}}")
+        widths = sorted(cls.example_options)
+        width = max((w for w in widths if w <= d_model), default=widths[0])
+        return dict(cls.example_options[width])
 
     @classmethod
     def width_values(cls, d_model: int, options: dict) -> list[int]:

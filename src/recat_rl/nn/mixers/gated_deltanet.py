@@ -38,6 +38,7 @@ from __future__ import annotations
 import abc
 import math
 from collections.abc import Callable
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -191,6 +192,10 @@ class GatedDeltaNet(DeltaMixerBase):
     ``d_model // num_heads``; ``width_option = "head_dim"``."""
 
     rule = "gated_deltanet"
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {
+        32: dict(num_heads=2),
+        64: dict(num_heads=4),
+    }
     chunked_kernel = staticmethod(gated_delta_rule_chunked)
     step_kernel = staticmethod(gated_delta_rule_step)
 

@@ -31,6 +31,8 @@ Examples:
 
 from __future__ import annotations
 
+from typing import Any, ClassVar
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -45,6 +47,10 @@ class GatedDeltaNet2(DeltaMixerBase):
     :class:`~recat_rl.nn.mixers.gated_deltanet.GatedDeltaNet`."""
 
     rule = "gated_deltanet2"
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {
+        32: dict(num_heads=2),
+        64: dict(num_heads=4),
+    }
     chunked_kernel = staticmethod(gated_delta_rule2_chunked)
     step_kernel = staticmethod(gated_delta_rule2_step)
     output_gate = staticmethod(torch.sigmoid)

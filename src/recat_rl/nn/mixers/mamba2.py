@@ -18,6 +18,7 @@ Examples:
 from __future__ import annotations
 
 import math
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -54,6 +55,11 @@ class Mamba2(Mixer):
 
     rule = "mamba2"
     width_option = "d_inner"
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {
+        32: dict(d_state=16, head_dim=8),
+        64: dict(d_state=16, head_dim=16),
+        256: dict(d_state=64, head_dim=64),
+    }
 
     def __init__(
         self,

@@ -36,6 +36,8 @@ Examples:
 
 from __future__ import annotations
 
+from typing import Any, ClassVar
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
@@ -80,6 +82,11 @@ class Mamba3(Mixer):
 
     rule = "mamba3"
     width_option = "d_inner"
+    example_options: ClassVar[dict[int, dict[str, Any]]] = {
+        32: dict(d_state=16, head_dim=4),
+        64: dict(d_state=16, head_dim=16),
+        256: dict(d_state=64, head_dim=64),
+    }
 
     def __init__(
         self,

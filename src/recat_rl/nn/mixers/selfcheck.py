@@ -3,7 +3,10 @@
 This is ``recat-rl rules``: a one-minute check that the kernels on this machine agree with
 their recurrent definition and how fast they are, and which kernel backend each rule runs on
 (:mod:`recat_rl.ops.backends`: ``torch``, ``fla``, ``mamba_ssm``; ``--device cuda`` to check the
-GPU's). The full measurement is ``benchmarks/memory_rules.py``.
+GPU's). Each rule is built with its class's example options at ``--d-model``
+(:meth:`~recat_rl.nn.mixers.base.Mixer.example_options_at`; at the default 256: Mamba heads of
+64 with 64 states, 4 delta-rule heads, 8 attention heads over a 4096-step cache). The full
+measurement is ``benchmarks/memory_rules.py``.
 
 Examples:
     >>> r = check_rule("mamba2", d_model=32, T=20, options=dict(d_state=16, head_dim=16))
@@ -20,20 +23,9 @@ import time
 import torch
 import tyro
 
-from recat_rl.nn import MIXERS, build_mixer, count_parameters
+from recat_rl.nn import MIXERS, build_mixer, count_parameters, mixer_class
 from recat_rl.nn.mixers.base import Mixer
 from recat_rl.ops.backends import backend_report
-
-#: per-rule options at d_model=256 used by the self-check and the benchmark
-DEFAULT_OPTIONS: dict[str, dict] = {
-    "mamba2": dict(d_state=64, head_dim=64),
-    "mamba3": dict(d_state=64, head_dim=64),
-    "gated_deltanet": dict(),
-    "gated_deltanet2": dict(),
-    "attention": dict(max_context=4096),
-    "lstm": dict(),
-    "gru": dict(),
-}
 
 
 def median_time(fn, repeats: int) -> float:
@@ -97,7 +89,7 @@ class RulesConfig:
     """Check every update rule on random data."""
 
     d_model: int = 256
-    """model width"""
+    """model width (each rule takes its class's ``example_options_at(d_model)``)"""
     T: int = 512
     """sequence length"""
     threads: int = 2
@@ -116,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     ok = True
     for rule in MIXERS:
-        r = check_rule(rule, cfg.d_model, cfg.T, DEFAULT_OPTIONS[rule], device=cfg.device)
+        options = mixer_class(rule).example_options_at(cfg.d_model)
+        r = check_rule(rule, cfg.d_model, cfg.T, options, device=cfg.device)
         ok &= r["rel_rms"] <= 2e-3
         print(
             f"{rule:<16}{r['backend']:<11}{r['params']:>10,}{r['rel_rms']:>11.2e}"
