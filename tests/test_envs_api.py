@@ -13,6 +13,7 @@ from recat_rl.envs.count import CountEnv
 from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW
 from recat_rl.envs.timer import TimerEnv
 
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_make_env_passes_check_env_specs_with_vla_keys(task):
     env = make_env(task, image_size=16)
