@@ -2,8 +2,8 @@
 
 Every rule is built with its class's example options at the width
 (:meth:`~recat_rl.nn.mixers.base.Mixer.example_options_at`: Mamba heads of 16 at width 64,
-where heads of 32 cannot get within 5%, and of 64 at 256), its width option matched to
-GRUModule's parameter count (``param_budget``). Measured per width
+where heads of 32 cannot get within 5%, and of 64 at 256; attention's cache set to ``--T``),
+its width option matched to GRUModule's parameter count (``param_budget``). Measured per width
 (64, 256) and batch (1, 16), on CPU without gradients:
 
 * ``step_us_t10`` / ``step_us_t4000``: one sequential-mode call with the tensordict in and out
@@ -213,6 +213,8 @@ def main() -> None:
             cells = {"GRUModule": gru, "LSTMModule": make_memory_cell("lstm", width, **KEYS)}
             for rule in args.rules.split(","):
                 options = mixer_class(rule).example_options_at(width)
+                if "max_context" in options:  # attention's cache holds the recurrent call's T
+                    options["max_context"] = args.T
                 cells[rule] = make_memory_cell(rule, width, param_budget=budget, **options, **KEYS)
             for batch in map(int, args.batches.split(",")):
                 group = measure_group(cells, width, batch, args)
