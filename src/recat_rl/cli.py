@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("recat_rl.training.cli:main", "train a policy by imitation of a dataset"),
     "eval": ("recat_rl.evaluation.cli:main", "evaluate a checkpoint: success, stages, latency"),
     "demo": ("recat_rl.demo:main", "collect, train ReCAT and a memoryless policy, compare"),
+    "probe": ("recat_rl.evaluation.probe_cli:main", "probe what a policy's memory holds (m vs z)"),
     "figure": ("recat_rl.evaluation.figure:main", "draw the comparison figure of a table.json"),
     "bench": ("recat_rl.bench:main", "run a benchmark (demo, rules, or benchmarks/<name>.py)"),
     "rules": (

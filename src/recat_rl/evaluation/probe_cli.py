@@ -1,0 +1,281 @@
+"""``recat-rl probe``: what a trained policy's memory holds, by held-out linear probes.
+
+    recat-rl probe --checkpoint runs/demo/count/recat runs/demo/count/no_memory --tasks count
+
+For every checkpoint (a run folder or a step folder) and task, roll the policy out on
+``episodes`` held-out scenes and probe its features for the task's hidden state
+(:mod:`recat_rl.evaluation.probes`): ``z`` (the memoryless control), every memory block's
+output and ``m``.
+
+Held-out scenes: the envs are built with the options of the run's demonstrations (read from the
+dataset's manifest: image size, control rate, layout and its jitter, and the instruction when
+the task is the dataset's), and reset from seeds ``seed .. seed + episodes - 1``; a seed that a
+demonstration attempt used (``manifest seed .. + next_attempt``) is refused, so no rollout
+starts where a demonstration did.
+
+Output: ``--out`` (default ``benchmarks/results/probes.json``, written atomically) with the
+machine, the config, and per checkpoint and task the rollouts (seeds, lengths, success), the
+folds (episodes fitted on / held out), and per target and feature the held-out ``score``
+(accuracy or R²), the ``chance`` score, the per-fold scores and the score over the episode
+(``by_progress``); the plot of those curves beside it (same name, ``.png``). One torch thread.
+
+Examples:
+    >>> import contextlib, io
+    >>> err = io.StringIO()
+    >>> from recat_rl.cli import main
+    >>> with contextlib.redirect_stderr(err):
+    ...     main(["probe", "--checkpoint", "no/such/run"])
+    2
+    >>> "no/such/run" in err.getvalue()
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import tyro
+
+from recat_rl.data.episodes import read_manifest, write_json_atomic
+from recat_rl.evaluation.cli import _run_dir
+from recat_rl.evaluation.probes import (
+    Rollouts,
+    fit_probe,
+    progress_curve,
+    record_rollouts,
+    task_targets,
+)
+from recat_rl.training.imitation import load_policy
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeConfig:
+    """Probe the memory of trained checkpoints on held-out rollouts."""
+
+    checkpoint: tuple[str, ...]
+    """run folders (their latest checkpoint) or checkpoint step folders"""
+    tasks: tuple[str, ...] | None = None
+    """tasks to roll out on (default: each checkpoint's dataset task)"""
+    episodes: int = 24
+    """held-out rollouts per checkpoint and task"""
+    seed: int = 10_000
+    """reset seed of rollout 0 (rollout i uses seed + i); must miss the demonstrations' seeds"""
+    folds: int = 4
+    """cross-fitting folds (grouped by episode)"""
+    bins: int = 10
+    """bins of episode progress for the curves"""
+    max_steps: int | None = None
+    """step limit per episode (default: the task's)"""
+    data: str | None = None
+    """the demonstrations' folder (default: the run's run_config.json ``data``)"""
+    out: str = "benchmarks/results/probes.json"
+    ema: bool = True
+    """use the EMA weights when the checkpoint has them"""
+
+
+def demonstrations(checkpoint: str, data: str | None) -> dict[str, Any]:
+    """The manifest of the checkpoint's demonstrations (``data``, else its run config's)."""
+    if data is None:
+        config = _run_dir(Path(checkpoint)) / "run_config.json"
+        if not config.exists():
+            raise FileNotFoundError(f"checkpoint: {config} not found; give --data")
+        data = json.loads(config.read_text())["data"]
+    manifest = read_manifest(data)
+    if manifest is None:
+        raise FileNotFoundError(f"data: no dataset manifest in {data} (give --data)")
+    return manifest
+
+
+def held_out_options(manifest: dict[str, Any], task: str, seed: int, episodes: int) -> dict:
+    """The env options of the demonstrations for ``task`` (no instruction for another task),
+    after checking that seeds ``seed .. seed + episodes - 1`` miss every demonstration attempt.
+
+    Examples:
+        >>> m = {"task": "count", "seed": 0, "next_attempt": 40,
+        ...      "options": {"image_size": 32, "instruction": "scoop twice"}}
+        >>> held_out_options(m, "recall", 10_000, 4)
+        {'image_size': 32}
+        >>> held_out_options(m, "count", 30, 4)
+        Traceback (most recent call last):
+        ...
+        ValueError: seed: rollouts 30 .. 33 overlap the demonstrations' reset seeds 0 .. 39; use a seed of 40 or more
+    """
+    first, used = int(manifest["seed"]), int(manifest["next_attempt"])
+    if seed < first + used and seed + episodes > first:
+        raise ValueError(
+            f"seed: rollouts {seed} .. {seed + episodes - 1} overlap the demonstrations' reset "
+            f"seeds {first} .. {first + used - 1}; use a seed of {first + used} or more"
+        )
+    options = dict(manifest["options"])
+    if task != manifest["task"]:
+        options.pop("instruction", None)
+    return options
+
+
+def machine() -> dict[str, Any]:
+    """What the numbers were measured on (the fields of ``benchmarks/_common.machine``)."""
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+    }
+
+
+def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
+    """Every target of ``rollouts.task`` probed from every recorded feature (JSON-ready)."""
+    report: dict[str, Any] = {}
+    for name, target in task_targets(rollouts.task).items():
+        rows, values = rollouts.targets[name]
+        episodes = rollouts.episode[rows]
+        entry: dict[str, Any] = {"kind": target.kind, "doc": target.doc, "steps": int(rows.size)}
+        if np.unique(episodes).size < 2 or np.unique(values, axis=0).shape[0] < 2:
+            entry["skipped"] = "defined in fewer than 2 episodes, or constant"
+            report[name] = entry
+            continue
+        entry["metric"] = "accuracy" if target.kind == "discrete" else "r2"
+        if target.kind == "discrete":
+            labels, counts = np.unique(values, return_counts=True)
+            entry["classes"] = {str(k): int(c) for k, c in zip(labels, counts, strict=True)}
+        entry["features"] = {}
+        for feature, matrix in rollouts.features.items():
+            result = fit_probe(matrix[rows], values, episodes, target.kind, folds)
+            entry["features"][feature] = {
+                "score": result.score,
+                "fold_scores": result.fold_scores,
+                "by_progress": progress_curve(result, values, rollouts.progress[rows], bins),
+            }
+            entry["chance"] = result.chance
+            entry["folds"] = [{"fitted": f, "held_out": h} for f, h in result.folds]
+        report[name] = entry
+    return report
+
+
+def run(config: ProbeConfig) -> dict[str, Any]:
+    """Roll out, probe and write ``config.out`` and its plot; returns the written dict."""
+    if config.episodes < 2:
+        raise ValueError(
+            f"episodes: expected at least 2 (probes are held out by episode), got {config.episodes}"
+        )
+    if not config.checkpoint:
+        raise ValueError("checkpoint: expected at least one run folder")
+    torch.set_num_threads(1)
+    tic = time.perf_counter()
+    policies: dict[str, Any] = {}
+    for checkpoint in config.checkpoint:
+        manifest = demonstrations(checkpoint, config.data)
+        tasks = config.tasks or (manifest["task"],)
+        for task in tasks:
+            task_targets(task)
+            held_out_options(manifest, task, config.seed, config.episodes)
+        policy = load_policy(checkpoint, ema=config.ema)
+        name = _run_dir(Path(checkpoint)).name
+        if name in policies:
+            raise ValueError(f"checkpoint: two runs named {name!r}; give distinct run folders")
+        entry: dict[str, Any] = {
+            "checkpoint": str(checkpoint),
+            "summary": policy.summary(),
+            "tasks": {},
+        }
+        for task in tasks:
+            start = time.perf_counter()
+            options = held_out_options(manifest, task, config.seed, config.episodes)
+            rollouts = record_rollouts(
+                policy,
+                task,
+                episodes=config.episodes,
+                seed=config.seed,
+                env_options=options,
+                max_steps=config.max_steps,
+            )
+            rolled = time.perf_counter() - start
+            entry["tasks"][task] = {
+                "env_options": options,
+                "seeds": [r.seed for r in rollouts.results],
+                "lengths": [r.length for r in rollouts.results],
+                "success": [r.success for r in rollouts.results],
+                "success_rate": float(np.mean([r.success for r in rollouts.results])),
+                "features": {k: int(v.shape[1]) for k, v in rollouts.features.items()},
+                "targets": probe_rollouts(rollouts, config.folds, config.bins),
+                "wall_s": {"rollouts": rolled, "probes": time.perf_counter() - start - rolled},
+            }
+        policies[name] = entry
+    result = {
+        "machine": machine(),
+        "config": dataclasses.asdict(config),
+        "policies": policies,
+        "wall_s": time.perf_counter() - tic,
+    }
+    out = Path(config.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out, result)
+    plot_probes(result, out.with_suffix(".png"))
+    return result
+
+
+def plot_probes(result: dict[str, Any], path: Path) -> None:
+    """One panel per probed (checkpoint, task, target): the held-out score over the episode of
+    every feature (``z`` dashed, ``m`` bold, the blocks thin), the chance score dotted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        (policy, task, name, entry)
+        for policy, block in result["policies"].items()
+        for task, t in block["tasks"].items()
+        for name, entry in t["targets"].items()
+        if "features" in entry
+    ]
+    cols = max(1, min(len(panels), 4))
+    rows = max(1, -(-len(panels) // cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.2 * rows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.axis("off")
+    if not panels:
+        axes[0, 0].text(0.5, 0.5, "no target varied: nothing probed", ha="center")
+    for ax, (policy, task, name, entry) in zip(axes.flat, panels, strict=False):
+        for feature, probe in entry["features"].items():
+            curve = np.array([np.nan if v is None else v for v in probe["by_progress"]])
+            x = (np.arange(curve.size) + 0.5) / curve.size
+            style = {"z": dict(ls="--", lw=1.5), "m": dict(lw=2.5)}.get(feature, dict(lw=0.8))
+            ax.plot(x, curve, label=f"{feature} ({probe['score']:.2f})", **style)
+        ax.axhline(entry["chance"], color="grey", ls=":", label=f"chance ({entry['chance']:.2f})")
+        ax.set_title(f"{policy} / {task}: {name}", fontsize=9)
+        ax.set_xlabel("episode progress t / length")
+        ax.set_ylabel("held-out " + entry["metric"])
+        ax.set_ylim(-0.05 if entry["metric"] == "accuracy" else -1.0, 1.05)
+        ax.legend(fontsize=6, loc="lower left")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    config = tyro.cli(ProbeConfig, args=argv, prog="recat-rl probe", description=__doc__)
+    result = run(config)
+    for policy, block in result["policies"].items():
+        for task, t in block["tasks"].items():
+            for name, entry in t["targets"].items():
+                if "features" not in entry:
+                    print(f"{policy} {task} {name}: skipped ({entry['skipped']})")
+                    continue
+                scores = "  ".join(f"{f} {p['score']:.3f}" for f, p in entry["features"].items())
+                print(
+                    f"{policy} {task} {name} [{entry['metric']}, chance {entry['chance']:.3f}]: {scores}"
+                )
+    print(f"wrote {config.out} in {result['wall_s']:.0f} s")
+    return 0
