@@ -187,6 +187,10 @@ class ProbeRecorder:
         >>> steps = rec.episodes[0]
         >>> len(steps), sorted(steps[0]["features"])[:2], steps[0]["features"]["m"].shape
         (3, ['block0', 'block1'], (64,))
+        >>> last = torch.from_numpy(steps[2]["features"]["block5"])  # m = RMSNorm(last block)
+        >>> bool(torch.allclose(policy.memory.mixer.final_norm(last), torch.from_numpy(
+        ...     steps[2]["features"]["m"]), atol=1e-5))
+        True
     """
 
     def __init__(self, policy: Any, task: str) -> None:
