@@ -16,8 +16,9 @@ starts where a demonstration did.
 Output: ``--out`` (default ``benchmarks/results/probes.json``, written atomically) with the
 machine, the config, and per checkpoint and task the rollouts (seeds, lengths, success), the
 folds (episodes fitted on / held out), and per target and feature the held-out ``score``
-(accuracy or R²), the ``chance`` score, the per-fold scores and the score over the episode
-(``by_progress``); the plot of those curves beside it (same name, ``.png``). One torch thread.
+(accuracy or R²), the ``chance`` score, the per-fold scores, the score over the episode
+(``by_progress``) and, for discrete targets, by the steps since the target last changed
+(``by_lag``: 0 .. 5, then 6 or more; ``lag_steps`` counts the rows of each bin); the plot of those curves beside it (same name, ``.png``). One torch thread.
 
 Examples:
     >>> import contextlib, io
@@ -49,11 +50,16 @@ from recat_rl.evaluation.cli import _run_dir
 from recat_rl.evaluation.probes import (
     Rollouts,
     fit_probe,
+    lag_curve,
     progress_curve,
     record_rollouts,
+    steps_since_change,
     task_targets,
 )
 from recat_rl.training.imitation import load_policy
+
+LAGS = 6
+"""the lag curves' last bin: ``>= LAGS`` steps since the target changed"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +153,8 @@ def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
         if target.kind == "discrete":
             labels, counts = np.unique(values, return_counts=True)
             entry["classes"] = {str(k): int(c) for k, c in zip(labels, counts, strict=True)}
+            since = steps_since_change(values, episodes)
+            entry["lag_steps"] = np.bincount(np.minimum(since, LAGS), minlength=LAGS + 1).tolist()
         entry["features"] = {}
         for feature, matrix in rollouts.features.items():
             result = fit_probe(matrix[rows], values, episodes, target.kind, folds)
@@ -155,6 +163,8 @@ def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
                 "fold_scores": result.fold_scores,
                 "by_progress": progress_curve(result, values, rollouts.progress[rows], bins),
             }
+            if target.kind == "discrete":
+                entry["features"][feature]["by_lag"] = lag_curve(result, values, since, LAGS)
             entry["chance"] = result.chance
             entry["folds"] = [{"fitted": f, "held_out": h} for f, h in result.folds]
         report[name] = entry

@@ -32,7 +32,8 @@ R², averaged over outputs), cross-fitted by episode (``GroupKFold``: the steps 
 predicted only by the probe fitted on the other folds' episodes; no episode is in both sides of
 a split). ``chance`` is the same protocol with the majority class / the training mean
 (``DummyClassifier`` / ``DummyRegressor``). :func:`progress_curve` gives the held-out score over
-the episode (bins of ``t / length``).
+the episode (bins of ``t / length``), :func:`lag_curve` that of a discrete probe by the steps
+since the target last changed.
 
 Examples:
     >>> import numpy as np
@@ -388,6 +389,41 @@ def fit_probe(
         chance_predicted=chance,
         folds=splits,
     )
+
+
+def steps_since_change(target: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """Per row, the steps since ``target`` last changed within its episode (rows in step order
+    per episode; an episode's first row counts as a change).
+
+    Examples:
+        >>> steps_since_change(np.array([0, 0, 1, 1, 1, 0]), np.array([0, 0, 0, 0, 1, 1])).tolist()
+        [0, 1, 0, 1, 0, 0]
+    """
+    target, episodes = np.asarray(target), np.asarray(episodes)
+    since = np.zeros(len(target), dtype=np.int64)
+    for i in range(1, len(target)):
+        same = episodes[i] == episodes[i - 1] and np.array_equal(target[i], target[i - 1])
+        since[i] = since[i - 1] + 1 if same else 0
+    return since
+
+
+def lag_curve(
+    result: ProbeResult, target: np.ndarray, since: np.ndarray, longest: int = 6
+) -> list[float | None]:
+    """Held-out accuracy of a discrete probe by the steps since the target last changed
+    (``0 .. longest - 1``, then ``>= longest``; ``None`` for no rows): how long after a scoop
+    the features show it.
+
+    Examples:
+        >>> r = ProbeResult("discrete", 0.5, 0.5, [], np.array([0, 0, 1, 1]), np.zeros(4), [])
+        >>> lag_curve(r, np.array([0, 1, 1, 1]), np.array([0, 0, 1, 2]), longest=2)
+        [0.5, 1.0, 1.0]
+    """
+    if result.kind != "discrete":
+        raise ValueError("result: the lag curve is for discrete targets")
+    hit = result.predicted == np.asarray(target)
+    lag = np.minimum(np.asarray(since), longest)
+    return [float(hit[lag == k].mean()) if (lag == k).any() else None for k in range(longest + 1)]
 
 
 def progress_curve(
