@@ -70,7 +70,8 @@ def test_probe_command_holds_out_episodes_and_writes_the_results(run, tmp_path):
 
 def test_probe_refuses_seeds_of_the_demonstrations(run, tmp_path, capsys):
     out = tmp_path / "probes.json"
-    assert main(["probe", "--checkpoint", str(run), "--seed", "0", "--out", str(out)]) == 2
+    args = ["probe", "--checkpoint", str(run), "--episodes", "2", "--max-steps", "2"]
+    assert main([*args, "--seed", "0", "--out", str(out)]) == 2
     assert "overlap the demonstrations' reset seeds 0 .. 1" in capsys.readouterr().err
     assert not out.exists()
 
