@@ -18,7 +18,10 @@ machine, the config, and per checkpoint and task the rollouts (seeds, lengths, s
 folds (episodes fitted on / held out), and per target and feature the held-out ``score``
 (accuracy or R²), the ``chance`` score, the per-fold scores, the score over the episode
 (``by_progress``) and, for discrete targets, by the steps since the target last changed
-(``by_lag``: 0 .. 5, then 6 or more; ``lag_steps`` counts the rows of each bin); the plot of those curves beside it (same name, ``.png``). One torch thread.
+(``by_lag``: 0 .. 5, then 6 or more; ``lag_steps`` counts the rows of each bin), and on the
+steps of the successful and of the failed rollouts apart (``by_outcome``; ``outcome_steps``
+counts them: a failed rollout's count is the env's, which the policy's memory may not share);
+the plot of those curves beside it (same name, ``.png``). One torch thread.
 
 Examples:
     >>> import contextlib, io
@@ -50,6 +53,7 @@ from recat_rl.evaluation.cli import _run_dir
 from recat_rl.evaluation.probes import (
     Rollouts,
     fit_probe,
+    held_out_score,
     lag_curve,
     progress_curve,
     record_rollouts,
@@ -155,6 +159,11 @@ def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
             entry["classes"] = {str(k): int(c) for k, c in zip(labels, counts, strict=True)}
             since = steps_since_change(values, episodes)
             entry["lag_steps"] = np.bincount(np.minimum(since, LAGS), minlength=LAGS + 1).tolist()
+        succeeded = np.array([rollouts.results[e].success for e in episodes])
+        entry["outcome_steps"] = {
+            "success": int(succeeded.sum()),
+            "failure": int((~succeeded).sum()),
+        }
         entry["features"] = {}
         for feature, matrix in rollouts.features.items():
             result = fit_probe(matrix[rows], values, episodes, target.kind, folds)
@@ -162,6 +171,12 @@ def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
                 "score": result.score,
                 "fold_scores": result.fold_scores,
                 "by_progress": progress_curve(result, values, rollouts.progress[rows], bins),
+            }
+            entry["features"][feature]["by_outcome"] = {
+                outcome: held_out_score(target.kind, values[rows_of], result.predicted[rows_of])
+                if rows_of.any()
+                else None
+                for outcome, rows_of in (("success", succeeded), ("failure", ~succeeded))
             }
             if target.kind == "discrete":
                 entry["features"][feature]["by_lag"] = lag_curve(result, values, since, LAGS)

@@ -195,7 +195,7 @@ class ProbeRecorder:
     """
 
     def __init__(self, policy: Any, task: str) -> None:
-        self.policy, self.task = policy, task
+        self.policy = policy
         self.fields = stage_fields(task)
         memory = getattr(policy, "memory", None)
         self.blocks = _BlockReadout(memory) if isinstance(memory, RecurrentMemory) else None
@@ -334,7 +334,14 @@ class ProbeResult:
     folds: list[tuple[list[int], list[int]]] = field(repr=False)
 
 
-def _score(kind: Kind, y: np.ndarray, p: np.ndarray) -> float:
+def held_out_score(kind: Kind, y: np.ndarray, p: np.ndarray) -> float:
+    """Accuracy (discrete) or R² averaged over outputs (continuous) of predictions ``p`` of
+    ``y``.
+
+    Examples:
+        >>> held_out_score("discrete", np.array([0, 1, 1]), np.array([0, 1, 0]))
+        0.6666666666666666
+    """
     return float(accuracy_score(y, p) if kind == "discrete" else r2_score(y, p))
 
 
@@ -379,11 +386,11 @@ def fit_probe(
         )
         chance[held] = dummy.fit(features[fit], target[fit]).predict(features[held])
         splits.append((sorted(set(episodes[fit].tolist())), sorted(set(episodes[held].tolist()))))
-        scores.append(_score(kind, target[held], predicted[held]))
+        scores.append(held_out_score(kind, target[held], predicted[held]))
     return ProbeResult(
         kind=kind,
-        score=_score(kind, target, predicted),
-        chance=_score(kind, target, chance),
+        score=held_out_score(kind, target, predicted),
+        chance=held_out_score(kind, target, chance),
         fold_scores=scores,
         predicted=predicted,
         chance_predicted=chance,
