@@ -48,7 +48,8 @@ import numpy as np
 import torch
 import tyro
 
-from recat_rl.data.episodes import read_manifest, write_json_atomic
+import recat_rl.baselines  # noqa: F401  (registers the baselines' families: their folders load)
+from recat_rl.data.episodes import read_manifest
 from recat_rl.evaluation.cli import _run_dir
 from recat_rl.evaluation.probes import (
     Rollouts,
@@ -60,7 +61,8 @@ from recat_rl.evaluation.probes import (
     steps_since_change,
     task_targets,
 )
-from recat_rl.training.imitation import load_policy
+from recat_rl.files import write_json_atomic
+from recat_rl.modules.policy import ChunkedPolicy
 
 LAGS = 6
 """the lag curves' last bin: ``>= LAGS`` steps since the target changed"""
@@ -203,7 +205,7 @@ def run(config: ProbeConfig) -> dict[str, Any]:
         for task in tasks:
             task_targets(task)
             held_out_options(manifest, task, config.seed, config.episodes)
-        policy = load_policy(checkpoint, ema=config.ema)
+        policy = ChunkedPolicy.from_pretrained(checkpoint, ema=config.ema)
         name = _run_dir(Path(checkpoint)).name
         if name in policies:
             raise ValueError(f"checkpoint: two runs named {name!r}; give distinct run folders")
