@@ -1,5 +1,7 @@
 """Library-wide logging helpers (usable from every layer).
 
+:func:`machine` is what every results file records about the machine it was measured on.
+
 TorchRL logs an INFO line per replay-buffer storage it creates (one per collected episode and
 per dataset read), which breaks the progress bars of ``recat-rl collect`` and ``train``;
 :func:`quiet_torchrl` holds them back for a block and restores the logger after.
@@ -9,7 +11,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import platform
 from collections.abc import Iterator
+from typing import Any
+
+import torch
 
 
 @contextlib.contextmanager
@@ -30,3 +37,23 @@ def quiet_torchrl() -> Iterator[None]:
         yield
     finally:
         logger.setLevel(level)
+
+
+def machine() -> dict[str, Any]:
+    """What a measurement ran on: platform, CPU, torch and its threads, the GPU (or ``None``),
+    and the load average when it was taken (timings on a shared machine are only comparable
+    within one run).
+
+    Examples:
+        >>> sorted(machine())
+        ['cpu_count', 'cuda', 'load_average_1_5_15min', 'platform', 'processor', 'threads', 'torch']
+    """
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "load_average_1_5_15min": os.getloadavg(),
+    }

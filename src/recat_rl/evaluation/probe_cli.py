@@ -39,7 +39,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
@@ -62,6 +61,7 @@ from recat_rl.evaluation.probes import (
     task_targets,
 )
 from recat_rl.files import write_json_atomic
+from recat_rl.logs import machine
 from recat_rl.modules.policy import ChunkedPolicy
 
 LAGS = 6
@@ -130,18 +130,6 @@ def held_out_options(manifest: dict[str, Any], task: str, seed: int, episodes: i
     if task != manifest["task"]:
         options.pop("instruction", None)
     return options
-
-
-def machine() -> dict[str, Any]:
-    """What the numbers were measured on (the fields of ``benchmarks/_common.machine``)."""
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
-    }
 
 
 def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
