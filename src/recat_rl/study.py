@@ -35,8 +35,10 @@ Examples:
     >>> cfg = StudyConfig(tasks=("count",), methods=("recat", "no_memory"))
     >>> cfg.runs()
     [('count', 'recat'), ('count', 'no_memory')]
-    >>> cfg.env_options("count")["control_hz"], cfg.policy_config("short_history").history_stride
-    (5.0, 3)
+    >>> cfg.env_options("count")["control_hz"]
+    5.0
+    >>> cfg.policy_config("short_history").memory.history_stride
+    3
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ from recat_rl.evaluation.report import (
     summary_table,
     write_study_media,
 )
-from recat_rl.modules.configuration import PolicyConfig
+from recat_rl.modules.configuration import DecoderConfig, EncoderConfig, PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint, write_json_atomic
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.imitation import ImitationConfig, load_policy, train
@@ -129,11 +131,13 @@ class StudyConfig:
     def policy_config(self, method: str) -> PolicyConfig:
         """The method's policy; a short history keeps its window in seconds at ``control_hz``."""
         base = PolicyConfig(
-            preset=self.preset, image_size=self.image_size, decoder_steps=self.decoder_steps
+            preset=self.preset,
+            encoder=EncoderConfig(image_size=self.image_size),
+            decoder=DecoderConfig(decoder_steps=self.decoder_steps),
         )
         cfg = method_config(method, base)
-        stride = max(1, round(cfg.history_stride * self.control_hz / REFERENCE_HZ))
-        return dataclasses.replace(cfg, history_stride=stride)
+        stride = max(1, round(cfg.memory.history_stride * self.control_hz / REFERENCE_HZ))
+        return cfg.override({"memory.history_stride": stride})
 
     def env_options(self, task: str) -> dict[str, Any]:
         """The options of ``task``'s envs, the same in collection and evaluation."""

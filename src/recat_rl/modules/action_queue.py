@@ -20,7 +20,7 @@ Examples:
     >>> from tensordict import TensorDict
     >>> from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
     >>> from recat_rl.nn.normalizer import ActionNormalizer
-    >>> dec = FlowMatchingDecoder.from_preset("small", action_dim=2, cond_dim=16)
+    >>> dec = FlowMatchingDecoder(2, d_model=128, cond_dim=16, num_heads=4)
     >>> norm = ActionNormalizer.from_stats({"mean": torch.zeros(2), "std": torch.ones(2)})
     >>> queue = ChunkedActionQueue(dec, norm, execute=4)
     >>> td = TensorDict({("recat", "z"): torch.randn(3, 16), ("recat", "m"): torch.randn(3, 16),

@@ -25,7 +25,7 @@ the same for every frame of an instruction, so the frame encoder runs them once 
 instruction (:meth:`~recat_rl.nn.encoder.frame_encoder.FrameEncoder.encode_shared`, exact).
 
 Backbones: built-in ones by default (trainable); pretrained ones from a local folder when
-``EncoderConfig.vision`` / ``.text`` name one (frozen and LoRA-adapted by default, rank 16 / 8).
+``EncoderConfig.vision_backbone`` / ``.text_backbone`` name one (frozen and LoRA-adapted by default, rank 16 / 8).
 Frozen backbones (with or without LoRA) always run in eval mode, so their dropout is off.
 
 Instruction cache: the text backbone's output is cached per distinct instruction (LRU,
@@ -65,8 +65,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDictBase
@@ -75,6 +74,7 @@ from torch import nn
 from torch.nn.utils.rnn import pad_sequence
 
 from recat_rl import keys
+from recat_rl.modules.configuration import PRESETS, EncoderConfig, preset_fields
 from recat_rl.modules.observations import camera_frames, proprio_frames
 from recat_rl.nn.encoder.backbones import (
     ByteTextEncoder,
@@ -85,84 +85,6 @@ from recat_rl.nn.encoder.backbones import (
 from recat_rl.nn.encoder.compressor import TokenCompressor
 from recat_rl.nn.encoder.frame_encoder import FrameEncoder
 from recat_rl.nn.encoder.lora import add_lora, freeze
-
-
-@dataclass(frozen=True)
-class EncoderConfig:
-    """Configuration of :class:`ObservationEncoder` (defaults: the paper's).
-
-    ``image_size`` / ``grid`` / ``vision_width`` build the built-in vision backbone; a pretrained
-    one brings its own. ``vision`` / ``text``: a folder (or a name in the package cache) of a
-    pretrained CLIP/SigLIP vision model / T5 encoder; ``None`` uses the built-in backbone.
-    ``freeze_*``: ``None`` freezes pretrained backbones and trains built-in ones. A frozen
-    backbone gets LoRA of rank ``*_lora_rank`` (``0``: frozen without LoRA).
-    """
-
-    cameras: tuple[str, ...] = ("side", "wrist")
-    state_dim: int = 8
-    width: int = 768
-    image_size: int = 224
-    grid: int = 16
-    num_global: int = 64
-    window: int = 4
-    pattern: str | tuple[str, ...] = "hybrid"
-    frame_layers: int = 6
-    """depth of a named frame-encoder ``pattern`` (hybrid, transformer, ssm)"""
-    num_heads: int = 12
-    mixer_options: Mapping[str, Mapping] = field(default_factory=dict)
-    vision: str | None = None
-    text: str | None = None
-    vision_width: int | None = None
-    text_width: int | None = None
-    text_layers: int = 2
-    text_heads: int = 12
-    max_instruction_length: int = 128
-    text_stride: int = 1
-    """instruction features averaged into one frame-encoder token (1: one token per text token;
-    byte-level text gives ~4x more tokens than subwords, so the CPU presets pool 4 bytes)"""
-    truncate_instruction: bool = False
-    freeze_vision: bool | None = None
-    freeze_text: bool | None = None
-    vision_lora_rank: int = 16
-    text_lora_rank: int = 8
-    text_cache_size: int = 1024
-
-
-PRESETS: dict[str, EncoderConfig] = {
-    # 2 x 224^2 cameras, 16x16 grid, width 768, 64 global + 16 local = 80 tokens per camera.
-    "paper": EncoderConfig(),
-    # Same structure, CPU-sized: 64^2 images, 8x8 grid, width 128, 12 + 4 = 16 tokens per camera.
-    # Within-frame sequences are short: SSD chunks of 16 halve the CPU time of chunks of 64.
-    "small": EncoderConfig(
-        width=128,
-        image_size=64,
-        grid=8,
-        num_global=12,
-        window=4,
-        num_heads=4,
-        mixer_options={"mamba2": {"d_state": 16, "head_dim": 32, "chunk_size": 16}},
-        text_layers=2,
-        text_heads=4,
-        max_instruction_length=96,
-        text_stride=4,
-    ),
-    # Test- and demo-sized: 32^2 images, 4x4 grid, width 64, 4 + 4 = 8 tokens per camera, a
-    # 2-layer hybrid frame encoder (mamba2, bidirectional): 2.5x faster to train than 6 layers.
-    "tiny": EncoderConfig(
-        width=64,
-        frame_layers=2,
-        image_size=32,
-        grid=4,
-        num_global=4,
-        window=2,
-        num_heads=2,
-        mixer_options={"mamba2": {"d_state": 16, "head_dim": 16, "chunk_size": 64}},
-        text_layers=1,
-        text_heads=2,
-        max_instruction_length=96,
-        text_stride=4,
-    ),
-}
 
 
 def pool_tokens(features: torch.Tensor, stride: int) -> torch.Tensor:
@@ -205,7 +127,7 @@ def _flatten(value, depth: int) -> list:
 class ObservationEncoder(TensorDictModuleBase):
     """Cameras, proprioception and instruction of each frame -> ``z`` ``[*B, width]``.
 
-    ``in_keys``: one image key per camera (in ``config.cameras`` order), then the state key,
+    ``in_keys``: one image key per camera (in ``cameras`` order), then the state key,
     then the instruction key (defaults from :mod:`recat_rl.keys`); ``out_keys``: ``[keys.Z]``.
     ``vision`` / ``text``: backbone objects following the protocols of
     :mod:`recat_rl.nn.encoder.backbones`, used in place of the configured ones (frozen only where
@@ -215,35 +137,42 @@ class ObservationEncoder(TensorDictModuleBase):
 
     def __init__(
         self,
-        config: EncoderConfig = EncoderConfig(),
+        config: EncoderConfig = PRESETS["paper"].encoder,
         *,
+        cameras: Sequence[str] = ("side", "wrist"),
+        state_dim: int = 8,
         vision: nn.Module | None = None,
         text: nn.Module | None = None,
         in_keys: Sequence | None = None,
         out_keys: Sequence | None = None,
     ) -> None:
         super().__init__()
-        cams = tuple(config.cameras)
+        unset = [n for n in preset_fields(EncoderConfig) if getattr(config, n) is None]
+        if unset:
+            raise ValueError(
+                f"config: {unset} unset; expected a resolved EncoderConfig (a PolicyConfig's "
+                "encoder, or PRESETS[name].encoder)"
+            )
+        cams = tuple(cameras)
         if len(set(cams)) != len(cams):
             raise ValueError(f"cameras: expected distinct camera names, got {cams!r}")
-        if config.state_dim < 1:
-            raise ValueError(f"state_dim: expected a positive int, got {config.state_dim}")
-        if config.text_stride < 1:
-            raise ValueError(f"text_stride: expected a positive int, got {config.text_stride}")
+        if isinstance(state_dim, bool) or not isinstance(state_dim, int) or state_dim < 1:
+            raise ValueError(f"state_dim: expected a positive int, got {state_dim!r}")
+        self.state_dim = state_dim
         self.config, self.cameras, self.out_dim = config, cams, config.width
         D = config.width
         if not cams:  # state and instruction only (e.g. ManiSkill state observations)
             vision = None
         elif vision is None:
             vision = (
-                PretrainedVision(config.vision)
-                if config.vision is not None
+                PretrainedVision(config.vision_backbone)
+                if config.vision_backbone is not None
                 else ConvPatchVision(config.image_size, config.grid, config.vision_width or D)
             )
         if text is None:
             text = (
-                PretrainedText(config.text)
-                if config.text is not None
+                PretrainedText(config.text_backbone)
+                if config.text_backbone is not None
                 else ByteTextEncoder(
                     config.text_width or D,
                     config.text_layers,
@@ -252,10 +181,12 @@ class ObservationEncoder(TensorDictModuleBase):
                 )
             )
         self.vision_frozen = (
-            config.vision is not None if config.freeze_vision is None else config.freeze_vision
+            config.vision_backbone is not None
+            if config.freeze_vision is None
+            else config.freeze_vision
         )
         self.text_frozen = (
-            config.text is not None if config.freeze_text is None else config.freeze_text
+            config.text_backbone is not None if config.freeze_text is None else config.freeze_text
         )
         self.text = _adapt(text, self.text_frozen, config.text_lora_rank)
         self.vision = self.compressor = None
@@ -277,7 +208,7 @@ class ObservationEncoder(TensorDictModuleBase):
         )
         self.text_type = nn.Parameter(torch.randn(D) * 0.02)
         self.camera_embed = nn.Parameter(torch.randn(len(cams), 1, D) * 0.02)
-        self.proprio = nn.Sequential(nn.Linear(config.state_dim, D), nn.GELU(), nn.Linear(D, D))
+        self.proprio = nn.Sequential(nn.Linear(state_dim, D), nn.GELU(), nn.Linear(D, D))
         self.frame_encoder = FrameEncoder(
             D,
             config.pattern,
@@ -302,24 +233,12 @@ class ObservationEncoder(TensorDictModuleBase):
 
     @classmethod
     def from_preset(
-        cls,
-        name: str,
-        *,
-        cameras: Sequence[str] = ("side", "wrist"),
-        state_dim: int = 8,
-        in_keys: Sequence | None = None,
-        out_keys: Sequence | None = None,
-        **overrides,
+        cls, name: str, *, cameras: Sequence[str] = ("side", "wrist"), state_dim: int = 8, **fields
     ) -> ObservationEncoder:
-        """The ``paper`` or ``small`` configuration, with any :class:`EncoderConfig` field
-        overridden by keyword, e.g. ``vision="/models/siglip", text="/models/t5"`` for pretrained
-        backbones (frozen, LoRA rank 16 / 8) in place of the built-in ones."""
-        if name not in PRESETS:
-            raise ValueError(f"name: expected one of {sorted(PRESETS)}, got {name!r}")
-        config = dataclasses.replace(
-            PRESETS[name], cameras=tuple(cameras), state_dim=state_dim, **overrides
-        )
-        return cls(config, in_keys=in_keys, out_keys=out_keys)
+        """The encoder of ``PRESETS[name]`` with any :class:`EncoderConfig` field set by
+        keyword, e.g. ``vision_backbone="/models/siglip", text_backbone="/models/t5"``."""
+        config = dataclasses.replace(PRESETS[name].encoder, **fields)
+        return cls(config, cameras=cameras, state_dim=state_dim)
 
     def train(self, mode: bool = True) -> ObservationEncoder:
         """As ``nn.Module.train``, but frozen backbones stay in eval mode."""
@@ -345,7 +264,7 @@ class ObservationEncoder(TensorDictModuleBase):
         return torch.stack(images, dim=1).flatten(0, 1)
 
     def _state(self, td: TensorDictBase) -> torch.Tensor:
-        return proprio_frames(td, self.in_keys[-2], self.config.state_dim, self.text_type.dtype)
+        return proprio_frames(td, self.in_keys[-2], self.state_dim, self.text_type.dtype)
 
     def _instructions(self, td: TensorDictBase) -> list[str]:
         key, bs = self.in_keys[-1], tuple(td.batch_size)

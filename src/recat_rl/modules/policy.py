@@ -35,7 +35,7 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -45,8 +45,16 @@ from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
+from recat_rl.modules.configuration import (
+    DEFAULT_ACTION_DIM,
+    DEFAULT_CAMERAS,
+    DEFAULT_STATE_DIM,
+    PolicyConfig,
+    PolicyFamily,
+    register_policy_family,
+)
 from recat_rl.modules.encoder import ObservationEncoder
-from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
+from recat_rl.modules.memory import RecurrentMemory, build_memory
 from recat_rl.modules.memory_cell import without_next_state
 from recat_rl.nn import parameter_counts
 from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
@@ -176,49 +184,44 @@ class ReCATPolicy(ChunkedPolicy):
         self.decoder_steps = decoder_steps
 
     @classmethod
-    def from_preset(
-        cls,
-        name: str = "small",
-        *,
-        action_dim: int = 8,
-        cameras: Sequence[str] = ("side", "wrist"),
-        state_dim: int = 8,
-        memory: bool | str | Mapping = True,
-        memory_options: Mapping | None = None,
-        encoder_options: Mapping | None = None,
-        decoder_options: Mapping | None = None,
-        **policy_options,
-    ) -> ReCATPolicy:
-        """The ``paper``, ``small`` or ``tiny`` policy.
-
-        ``memory``: ``True`` (the preset's memory), ``False`` (memoryless baseline), options for
-        :meth:`RecurrentMemory.from_preset`, or a kind of
-        :func:`~recat_rl.modules.memory.build_memory` (``MEMORY_KINDS``) with its
-        ``memory_options``."""
-        encoder = ObservationEncoder.from_preset(
-            name, cameras=cameras, state_dim=state_dim, **dict(encoder_options or {})
+    def from_config(cls, config: PolicyConfig) -> ReCATPolicy:
+        """The policy of a (resolved) :class:`PolicyConfig`: its encoder at the model width
+        ``config.encoder.width``, the memory of ``config.memory`` at that width, and a decoder
+        whose keys and values (``z``, ``m``) have that width; ``memory.kind == "none"`` gives the
+        memoryless baseline (decoder conditioning ``"none"``). The policy family ``recat``."""
+        enc, dec = config.encoder, config.decoder
+        width = enc.width
+        encoder = ObservationEncoder(
+            enc,
+            cameras=DEFAULT_CAMERAS if config.cameras is None else config.cameras,
+            state_dim=config.state_dim or DEFAULT_STATE_DIM,
         )
-        width = encoder.config.width
-        if isinstance(memory, str):
-            if memory not in MEMORY_KINDS:
-                raise ValueError(
-                    f"memory: unknown kind {memory!r}; expected one of {list(MEMORY_KINDS)}"
-                )
-            mem = build_memory(memory, name, width, **dict(memory_options or {}))
-        elif memory is False:
-            mem = None
-        else:
-            mem = RecurrentMemory.from_preset(
-                name, **(dict(memory) if isinstance(memory, Mapping) else {})
-            )
-        decoder = FlowMatchingDecoder.from_preset(
-            name,
-            action_dim=action_dim,
+        memory = build_memory(config.memory, width)
+        decoder = FlowMatchingDecoder(
+            config.action_dim or DEFAULT_ACTION_DIM,
+            horizon=dec.horizon,
+            d_model=dec.width or width,
             cond_dim=width,
-            **({"conditioning": "none"} if mem is None else {}),
-            **dict(decoder_options or {}),
+            num_blocks=dec.num_blocks,
+            num_heads=dec.num_heads,
+            conditioning="none" if memory is None else dec.conditioning,
+            memory_dropout=0.0 if memory is None else dec.memory_dropout,
         )
-        return cls(encoder, mem, decoder, **policy_options)
+        policy = cls(
+            encoder,
+            memory,
+            decoder,
+            execute=dec.execute,
+            num_steps=dec.num_steps,
+            decoder_steps=dec.decoder_steps,
+        )
+        policy.normalizer.mode = config.normalization
+        return policy
+
+    @classmethod
+    def from_preset(cls, name: str = "small", **fields) -> ReCATPolicy:
+        """``from_config(PolicyConfig(preset=name, **fields))``."""
+        return cls.from_config(PolicyConfig(preset=name, **fields))
 
     def summary(self) -> str:
         """One line: parts, widths and parameter counts."""
@@ -291,3 +294,6 @@ class ReCATPolicy(ChunkedPolicy):
             generator=generator,
             **({"m_pad": m_pad} if m_pad is not None else {}),
         )
+
+
+register_policy_family("recat", PolicyFamily(ReCATPolicy.from_config))

@@ -45,7 +45,8 @@ class ImitationConfig:
 
 
 def train(config: ImitationConfig) -> dict:
-    """Run (or resume) one imitation run; returns the trainer's summary.
+    """Run (or resume) one imitation run; returns the trainer's summary plus ``"parameters"``,
+    the policy's ``(total, trainable)`` parameter counts.
 
     Every random stream is seeded from ``config.train.seed`` before the policy is built, so the
     initial weights, the batches, the chunk targets and the flow noise are functions of the seed:
@@ -67,7 +68,8 @@ def train(config: ImitationConfig) -> dict:
         trainer = Trainer(
             policy, policy.loss, batches, config.train, model_config=policy_config.to_dict()
         )
-        return trainer.fit(resume=config.resume)
+        summary = trainer.fit(resume=config.resume)
+        return {**summary, "parameters": policy.num_parameters()}
 
 
 def load_policy(path: str | os.PathLike, *, ema: bool = True) -> ChunkedPolicy:

@@ -1,6 +1,7 @@
 """Every baseline and sweep of the paper's comparisons as named :class:`PolicyConfig` overrides.
 
-``METHODS[name]`` is a dict of ``PolicyConfig`` fields; :func:`method_config` applies it to a
+``METHODS[name]`` is a dict of ``PolicyConfig`` overrides (``"memory.kind"`` keys or nested
+dicts); :func:`method_config` applies it to a
 base configuration (preset, cameras, action and state dimensions stay the base's), so that one
 name selects one comparison:
 
@@ -22,9 +23,9 @@ name selects one comparison:
 (total and memory; default presets ``tiny`` and ``small``).
 
 Examples:
-    >>> from recat_rl.training.imitation import PolicyConfig
+    >>> from recat_rl.modules.configuration import PolicyConfig
     >>> cfg = method_config("depth2", PolicyConfig(preset="tiny"))
-    >>> cfg.memory_blocks, cfg.preset
+    >>> cfg.memory.num_blocks, cfg.preset
     (2, 'tiny')
     >>> method_config("short_histroy", PolicyConfig())
     Traceback (most recent call last):
@@ -34,7 +35,6 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import sys
 
@@ -44,28 +44,32 @@ from recat_rl.modules.configuration import PolicyConfig
 
 METHODS: dict[str, dict] = {
     "recat": {},
-    "no_memory": {"memory": "none"},
-    "short_history": {"memory": "short_history", "history_window": 8, "history_stride": 10},
-    "lstm": {"memory": "lstm"},
-    "gru": {"memory": "gru"},
-    "attention_only": {"memory": "attention_only"},
-    "recurrent_only": {"memory": "recurrent_only"},
-    "gated_retrieval": {"memory": "gated_retrieval"},
-    "rule_mamba3": {"memory_rule": "mamba3"},
-    "rule_gated_deltanet": {"memory_rule": "gated_deltanet"},
-    "rule_gated_deltanet2": {"memory_rule": "gated_deltanet2"},
-    "depth2": {"memory_blocks": 2},
-    **{f"dstate{n}": {"d_state": n} for n in (32, 64, 128, 256)},
-    "cond_late_fusion": {"conditioning": "late_fusion"},
-    "cond_adaln": {"conditioning": "adaln"},
-    "cond_scale": {"conditioning": "scale"},
-    "cond_gate": {"conditioning": "gate"},
-    "cond_dropout": {"memory_dropout": 0.3},
-    "encoder_transformer": {"frame_encoder": "transformer"},
-    "encoder_ssm": {"frame_encoder": "ssm"},
-    "diffusion_policy": {"policy": "diffusion", "memory": "none"},
-    "diffusion_policy_h": {"policy": "diffusion", "memory": "short_history"},
+    "no_memory": {"memory.kind": "none"},
+    "short_history": {
+        "memory": {"kind": "short_history", "history_window": 8, "history_stride": 10}
+    },
+    "lstm": {"memory.kind": "lstm"},
+    "gru": {"memory.kind": "gru"},
+    "attention_only": {"memory.kind": "attention_only"},
+    "recurrent_only": {"memory.kind": "recurrent_only"},
+    "gated_retrieval": {"memory.kind": "gated_retrieval"},
+    "rule_mamba3": {"memory.rule": "mamba3"},
+    "rule_gated_deltanet": {"memory.rule": "gated_deltanet"},
+    "rule_gated_deltanet2": {"memory.rule": "gated_deltanet2"},
+    "depth2": {"memory.num_blocks": 2},
+    **{f"dstate{n}": {"memory.d_state": n} for n in (32, 64, 128, 256)},
+    "cond_late_fusion": {"decoder.conditioning": "late_fusion"},
+    "cond_adaln": {"decoder.conditioning": "adaln"},
+    "cond_scale": {"decoder.conditioning": "scale"},
+    "cond_gate": {"decoder.conditioning": "gate"},
+    "cond_dropout": {"decoder.memory_dropout": 0.3},
+    "encoder_transformer": {"encoder.pattern": "transformer"},
+    "encoder_ssm": {"encoder.pattern": "ssm"},
+    "diffusion_policy": {"policy": "diffusion", "memory.kind": "none"},
+    "diffusion_policy_h": {"policy": "diffusion", "memory.kind": "short_history"},
 }
+"""Every method by name: overrides of :class:`PolicyConfig` fields, as ``"part.field"`` keys or
+nested dicts (:meth:`PolicyConfig.override`)."""
 
 
 def method_config(name: str, base: PolicyConfig | None = None) -> PolicyConfig:
@@ -75,7 +79,7 @@ def method_config(name: str, base: PolicyConfig | None = None) -> PolicyConfig:
         close = difflib.get_close_matches(name, METHODS, n=1)
         hint = f"did you mean {close[0]!r}? " if close else ""
         raise ValueError(f"method: unknown {name!r}; {hint}(known: {', '.join(METHODS)})")
-    return dataclasses.replace(base or PolicyConfig(), **METHODS[name])
+    return (base or PolicyConfig()).override(METHODS[name])
 
 
 def parameter_counts(preset: str = "tiny", **base) -> dict[str, dict[str, int]]:

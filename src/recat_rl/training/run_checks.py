@@ -27,6 +27,7 @@ from pathlib import Path
 
 from recat_rl.data.dataset import dataset_identity
 from recat_rl.data.episodes import write_json_atomic
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.data import EpisodeBatches
 from recat_rl.training.imitation import ImitationConfig
@@ -77,7 +78,7 @@ def check_run(config: ImitationConfig, *, allow_other_data: bool = False) -> dic
         return identity
     ckpt = load_checkpoint(out)
     path = ckpt.trainer_state["path"]
-    changed = differences(ckpt.config, policy.to_dict())
+    changed = differences(PolicyConfig.from_dict(ckpt.config).flat_dict(), policy.flat_dict())
     if changed:
         raise ValueError(f"policy: differs from checkpoint {path} in {changed}")
     saved = ckpt.trainer_state["train_config"]

@@ -18,31 +18,19 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import dataclasses
+from collections.abc import Sequence
 
 import torch
 from torch import nn
 
+from recat_rl.baselines.diffusion_policy.config import DiffusionConfig, diffusion_preset
 from recat_rl.baselines.diffusion_policy.unet1d import ConditionalUnet1D
 from recat_rl.nn import parameter_counts
 from recat_rl.nn.decoder.flow_matching import flow_matching_loss
 from recat_rl.ops._checks import check_shape
 
 PREDICTIONS = ("epsilon", "sample")
-
-# keyword arguments of DiffusionDecoder per preset
-DECODER_PRESETS: dict[str, dict] = {
-    "paper": dict(horizon=16, dims=(256, 512, 1024), kernel_size=5, num_groups=8, step_dim=256),
-    "small": dict(horizon=16, dims=(64, 128, 256), kernel_size=5, num_groups=8, step_dim=64),
-    "tiny": dict(horizon=16, dims=(32, 64, 128), kernel_size=5, num_groups=8, step_dim=32),
-}
-
-
-def preset_options(presets: Mapping[str, dict], name: str) -> dict:
-    """A copy of ``presets[name]``; an unknown name is a ``ValueError`` listing the known ones."""
-    if name not in presets:
-        raise ValueError(f"name: unknown preset {name!r}; expected one of {sorted(presets)}")
-    return dict(presets[name])
 
 
 class DiffusionDecoder(nn.Module):
@@ -115,11 +103,28 @@ class DiffusionDecoder(nn.Module):
         self.sample_scheduler = DDIMScheduler(**schedule)
 
     @classmethod
-    def from_preset(
-        cls, name: str, *, action_dim: int, cond_dim: int, **overrides
+    def from_config(
+        cls, config: DiffusionConfig, *, action_dim: int, cond_dim: int
     ) -> DiffusionDecoder:
-        """The ``paper``, ``small`` or ``tiny`` U-Net (``DECODER_PRESETS``), overridable."""
-        return cls(action_dim, cond_dim, **{**preset_options(DECODER_PRESETS, name), **overrides})
+        """The U-Net decoder of ``config`` (``horizon``, ``dims``, ``kernel_size``,
+        ``num_groups``, ``step_dim``)."""
+        return cls(
+            action_dim,
+            cond_dim,
+            config.horizon,
+            config.dims,
+            config.kernel_size,
+            config.num_groups,
+            config.step_dim,
+        )
+
+    @classmethod
+    def from_preset(
+        cls, name: str, *, action_dim: int, cond_dim: int, **fields
+    ) -> DiffusionDecoder:
+        """:meth:`from_config` of ``DIFFUSION_PRESETS[name]`` with ``fields`` replaced."""
+        config = dataclasses.replace(diffusion_preset(name), **fields)
+        return cls.from_config(config, action_dim=action_dim, cond_dim=cond_dim)
 
     def _cond(self, z: torch.Tensor, m: torch.Tensor | None, batch: int | None) -> torch.Tensor:
         """Checked ``z`` as ``[B, cond_dim]`` (a window ``[B, n, D]`` flattened)."""

@@ -60,6 +60,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -69,23 +70,14 @@ from torch import nn
 from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
-from recat_rl.baselines.diffusion_policy.decoder import DiffusionDecoder, preset_options
+from recat_rl.baselines.diffusion_policy.config import DiffusionConfig, diffusion_preset
+from recat_rl.baselines.diffusion_policy.decoder import DiffusionDecoder
 from recat_rl.baselines.diffusion_policy.resnet import ResNet18
 from recat_rl.baselines.history import ShortHistory
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.observations import camera_frames, proprio_frames
 from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, loss_steps
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
-
-# keyword arguments of DPObservationEncoder / DiffusionDecoder per preset
-ENCODER_PRESETS: dict[str, dict] = {
-    # ResNet-18 (width 64, ImageNet stem) per camera at 224 px, 512 features each
-    "paper": dict(image_size=224, resnet={"width": 64, "stem": "imagenet"}, state_width=64),
-    # same structure, CPU-sized: width 16, 3x3 stem for 64 px images
-    "small": dict(image_size=64, resnet={"width": 16, "stem": "cifar"}, state_width=32),
-    # tests and the CPU demo: width 8 at 32 px
-    "tiny": dict(image_size=32, resnet={"width": 8, "stem": "cifar"}, state_width=16),
-}
 
 
 class DPObservationEncoder(TensorDictModuleBase):
@@ -218,6 +210,44 @@ class DiffusionPolicy(ChunkedPolicy):
         self.decoder_steps = decoder_steps
 
     @classmethod
+    def from_config(
+        cls,
+        config: DiffusionConfig,
+        *,
+        action_dim: int = 8,
+        cameras: Sequence[str] = ("side", "wrist"),
+        state_dim: int = 8,
+        history: bool | Mapping | None = None,
+    ) -> DiffusionPolicy:
+        """The DP of ``config`` (:class:`DiffusionConfig`). ``history``: DP-H, ``True`` (the
+        paper's window: 8 frames at stride 10) or options of :class:`ShortHistory` (``window``,
+        ``stride``); ``None`` / ``False``: DP."""
+        encoder = DPObservationEncoder(
+            cameras,
+            state_dim,
+            image_size=config.image_size,
+            resnet={"width": config.resnet_width, "stem": config.resnet_stem},
+            share_cameras=config.share_cameras,
+            state_width=config.state_width,
+        )
+        hist = None
+        if history is not None and history is not False:
+            options = dict(history) if isinstance(history, Mapping) else {}
+            hist = ShortHistory(encoder.out_dim, **options, in_key=encoder.out_keys[0])
+        window = 1 if hist is None else hist.window
+        decoder = DiffusionDecoder.from_config(
+            config, action_dim=action_dim, cond_dim=encoder.out_dim * window
+        )
+        return cls(
+            encoder,
+            decoder,
+            hist,
+            execute=config.execute,
+            num_steps=config.num_steps,
+            decoder_steps=config.decoder_steps,
+        )
+
+    @classmethod
     def from_preset(
         cls,
         name: str = "small",
@@ -226,29 +256,15 @@ class DiffusionPolicy(ChunkedPolicy):
         cameras: Sequence[str] = ("side", "wrist"),
         state_dim: int = 8,
         history: bool | Mapping | None = None,
-        encoder_options: Mapping | None = None,
-        decoder_options: Mapping | None = None,
-        **policy_options,
+        **fields,
     ) -> DiffusionPolicy:
-        """The ``paper`` (ResNet-18 width 64 per camera at 224 px, U-Net ``(256, 512, 1024)``),
-        ``small`` or ``tiny`` DP (``ENCODER_PRESETS`` / ``DECODER_PRESETS``), any part
-        overridden by ``encoder_options`` / ``decoder_options``; ``policy_options`` go to the
-        constructor. ``history``: DP-H, ``True`` (the paper's window: 8 frames at stride 10) or
-        options of :class:`ShortHistory` (``window``, ``stride``); ``None`` / ``False``: DP."""
-        enc = {**preset_options(ENCODER_PRESETS, name), **dict(encoder_options or {})}
-        encoder = DPObservationEncoder(cameras, state_dim, **enc)
-        hist = None
-        if history is not None and history is not False:
-            options = dict(history) if isinstance(history, Mapping) else {}
-            hist = ShortHistory(encoder.out_dim, **options, in_key=encoder.out_keys[0])
-        window = 1 if hist is None else hist.window
-        decoder = DiffusionDecoder.from_preset(
-            name,
-            action_dim=action_dim,
-            cond_dim=encoder.out_dim * window,
-            **dict(decoder_options or {}),
+        """:meth:`from_config` of ``DIFFUSION_PRESETS[name]`` (``paper``: ResNet-18 width 64 per
+        camera at 224 px, U-Net ``(256, 512, 1024)``; ``small``; ``tiny``) with any
+        :class:`DiffusionConfig` field replaced by keyword."""
+        config = dataclasses.replace(diffusion_preset(name), **fields)
+        return cls.from_config(
+            config, action_dim=action_dim, cameras=cameras, state_dim=state_dim, history=history
         )
-        return cls(encoder, decoder, hist, **policy_options)
 
     def summary(self) -> str:
         """One line: parts, widths and parameter counts."""

@@ -42,7 +42,7 @@ act also without the memory. :meth:`~FlowMatchingDecoder.velocity` and
 
 Examples:
     >>> import torch
-    >>> dec = FlowMatchingDecoder.from_preset("small", action_dim=8)
+    >>> dec = FlowMatchingDecoder(8, d_model=128, cond_dim=128, num_heads=4)  # the small preset
     >>> z, m = torch.randn(2, 128), torch.randn(2, 3, 128)  # one z token, three m tokens
     >>> loss = dec.loss(torch.randn(2, 16, 8), z, m)
     >>> loss.shape, bool(loss > 0)
@@ -72,15 +72,6 @@ from recat_rl.ops._checks import check_shape
 
 CONDITIONINGS = ("cross_attention", "late_fusion", "adaln", "scale", "gate", "none")
 LATE_FUSION_BLOCKS = 2  # "late_fusion": m cross-attention in this many final blocks
-
-PRESETS: dict[str, dict] = {
-    # the paper: 4 blocks of width 768 over K = 16 action tokens; z and m are 768-wide
-    "paper": dict(horizon=16, d_model=768, cond_dim=768, num_blocks=4, num_heads=12),
-    # same structure, CPU-sized (matches the small encoder / memory width 128)
-    "small": dict(horizon=16, d_model=128, cond_dim=128, num_blocks=4, num_heads=4),
-    # tests and the CPU demo (matches the tiny encoder / memory width 64)
-    "tiny": dict(horizon=16, d_model=64, cond_dim=64, num_blocks=2, num_heads=2),
-}
 
 
 class Attention(nn.Module):
@@ -204,7 +195,8 @@ class TauEmbedding(nn.Module):
 
 class FlowMatchingDecoder(nn.Module):
     """Velocity field, loss and sampler of an action chunk ``[B, K, d_a]`` (see the module
-    docstring for the equations and the conditioning variants).
+    docstring for the equations and the conditioning variants). The defaults are the paper's
+    sizes; :class:`~recat_rl.modules.configuration.DecoderConfig` holds those of each preset.
 
     Actions are in normalized space throughout (normalize before :meth:`loss`, un-normalize what
     :meth:`sample` returns).
@@ -311,14 +303,6 @@ class FlowMatchingDecoder(nn.Module):
         if self.conditioning in ("scale", "gate"):
             return self.conditioning
         return None  # "adaln" (through the norms) and "none"
-
-    @classmethod
-    def from_preset(cls, name: str, *, action_dim: int, **overrides) -> FlowMatchingDecoder:
-        """The ``"paper"`` or ``"small"`` configuration (``PRESETS``), any argument overridden
-        by keyword (e.g. ``conditioning="late_fusion"``)."""
-        if name not in PRESETS:
-            raise ValueError(f"name: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
-        return cls(action_dim, **{**PRESETS[name], **overrides})
 
     # ----------------------------------------------------------------------------- inputs
     def _tokens(
