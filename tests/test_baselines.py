@@ -37,10 +37,10 @@ from recat_rl.baselines.history import ShortHistory
 from recat_rl.baselines.retrieval.memory import GatedRetrievalMemory
 from recat_rl.envs.torchrl_env import make_env
 from recat_rl.modules.action_queue import QUEUE_CHUNK, QUEUE_POSITION
-from recat_rl.modules.configuration import PolicyConfig
+from recat_rl.modules.configuration import DecoderConfig, MemoryConfig, PolicyConfig
 from recat_rl.training.methods import METHODS, method_config
 
-BASE = PolicyConfig(preset="tiny", cameras=("side",), image_size=32, decoder_steps=4)
+BASE = PolicyConfig(preset="tiny", cameras=("side",), decoder=DecoderConfig(decoder_steps=4))
 MEMORY_PARAMS = {
     "recat": 190_424,
     "recurrent_only": 202_128,
@@ -176,7 +176,7 @@ def test_short_history_decoder_ignores_the_empty_window_slots():
         for p in policy.decoder.parameters():
             if not p.any():
                 p.normal_(0.0, 0.1)
-    queue, W, D = policy.queue, BASE.history_window, policy.encoder.config.width
+    queue, W, D = policy.queue, BASE.memory.history_window, policy.encoder.config.width
     assert queue.m_valid_key == keys.HISTORY_VALID
 
     def first_action(window: torch.Tensor) -> torch.Tensor:
@@ -294,22 +294,22 @@ def test_gate_is_binary_and_straight_through_in_training():
 
 
 def test_old_config_json_with_a_bool_memory_still_loads(tmp_path):
-    old = {**BASE.to_dict(), "memory": False}
-    del old["memory_blocks"], old["policy"]  # fields that did not exist then
-    path = tmp_path / "config.json"
+    old = {"preset": "tiny", "cameras": ["side"], "decoder_steps": 4, "memory": False}
+    path = tmp_path / "config.json"  # a flat config.json written before the memory kinds
     path.write_text(json.dumps(old))
     cfg = PolicyConfig.from_dict(json.loads(path.read_text()))
-    assert cfg.memory == "none" and cfg.build().memory is None
-    assert PolicyConfig.from_dict({**old, "memory": True}).memory == "recat"
-    assert PolicyConfig(memory=True).memory == "recat"  # keyword callers with a bool
+    assert cfg.memory.kind == "none" and cfg.build().memory is None
+    assert PolicyConfig.from_dict({**old, "memory": True}).memory.kind == "recat"
 
 
 def test_bad_method_and_config_values_are_clear_errors():
     with pytest.raises(ValueError, match="did you mean 'gated_retrieval'"):
         method_config("gated_retreival", BASE)
-    with pytest.raises(ValueError, match="memory: unknown kind 'transformer'"):
-        PolicyConfig(memory="transformer")
-    with pytest.raises(ValueError, match="memory_rule.*no effect on memory='lstm'|rule"):
-        PolicyConfig(preset="tiny", memory="lstm", memory_rule="mamba3").build()
-    with pytest.raises(ValueError, match="memory='none' has no memory path"):
-        PolicyConfig(memory="none", conditioning="adaln")
+    with pytest.raises(ValueError, match="memory.kind: unknown 'transformer'"):
+        PolicyConfig(memory=MemoryConfig(kind="transformer"))
+    with pytest.raises(
+        ValueError, match="memory.rule: 'mamba3' has no effect on memory.kind='lstm'"
+    ):
+        PolicyConfig(preset="tiny", memory=MemoryConfig(kind="lstm", rule="mamba3"))
+    with pytest.raises(ValueError, match="memory.kind='none' has no memory path"):
+        PolicyConfig(memory=MemoryConfig(kind="none"), decoder=DecoderConfig(conditioning="adaln"))

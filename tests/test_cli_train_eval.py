@@ -9,7 +9,7 @@ import pytest
 
 from recat_rl.cli import main
 
-TINY = ["--policy.preset", "tiny", "--policy.image-size", "32", "--train.batch-size", "2"]
+TINY = ["--policy.preset", "tiny", "--policy.encoder.image-size", "32", "--train.batch-size", "2"]
 TRAIN = ["--train.warmup-steps", "1", "--train.log-every", "1", "--train.checkpoint-every", "1"]
 
 

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 from recat_rl.data.stats import compute_stats
 from recat_rl.data.stats import normalize as data_normalize
+from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.nn.decoder.flow_matching import (
     euler_sample,
     flow_matching_loss,
@@ -17,7 +18,7 @@ from recat_rl.nn.decoder.flow_matching import (
     sample_tau,
     target_velocity,
 )
-from recat_rl.nn.decoder.transformer import CONDITIONINGS, PRESETS, FlowMatchingDecoder
+from recat_rl.nn.decoder.transformer import CONDITIONINGS, FlowMatchingDecoder
 from recat_rl.nn.normalizer import ActionNormalizer
 
 D_A, K, Z_DIM, M_DIM = 3, 4, 16, 24
@@ -408,19 +409,17 @@ def test_overfits_fixed_chunks_and_samples_them():
 
 
 def test_presets():
-    assert PRESETS["paper"] == dict(
-        horizon=16, d_model=768, cond_dim=768, num_blocks=4, num_heads=12
-    )
     with torch.device("meta"):
-        paper = FlowMatchingDecoder.from_preset("paper", action_dim=8)
+        paper = FlowMatchingDecoder(8)  # the defaults are the paper preset's sizes
+        from_config = PolicyConfig(preset="paper").build().decoder
     assert len(paper.blocks) == 4 and paper.horizon == 16 and paper.d_model == 768
+    assert paper.num_parameters() == from_config.num_parameters()
     total, trainable = paper.num_parameters()
     assert total == trainable > 50_000_000
-    small = FlowMatchingDecoder.from_preset("small", action_dim=8, conditioning="late_fusion")
-    assert small.d_model == 128 and small.conditioning == "late_fusion"
+    small = PolicyConfig(preset="small").override({"decoder.conditioning": "late_fusion"})
+    small = small.build().decoder
+    assert small.d_model == small.cond_dim == 128 and small.conditioning == "late_fusion"
     assert small.num_parameters()[0] < 5_000_000
-    with pytest.raises(ValueError, match="name.*'paper', 'small'"):
-        FlowMatchingDecoder.from_preset("large", action_dim=8)
 
 
 def test_bad_arguments_name_themselves():

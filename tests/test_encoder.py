@@ -209,7 +209,9 @@ def pretrained_dirs(tmp_path_factory):
 
 @pytest.mark.parametrize("vision", ["siglip", "clip"])
 def test_pretrained_backbones_load_from_disk(pretrained_dirs, vision):
-    e = tiny(vision=str(pretrained_dirs / vision), text=str(pretrained_dirs / "t5"))
+    e = tiny(
+        vision_backbone=str(pretrained_dirs / vision), text_backbone=str(pretrained_dirs / "t5")
+    )
     assert type(e.vision).__name__ == "PretrainedVision" and e.vision.grid == 4
     assert type(e.text).__name__ == "PretrainedText"
     assert e.vision_frozen and e.text_frozen  # pretrained: frozen + LoRA by default
@@ -227,7 +229,7 @@ def test_pretrained_backbones_load_from_disk(pretrained_dirs, vision):
 
 def test_pretrained_backbone_by_name_from_the_package_cache(pretrained_dirs, monkeypatch):
     monkeypatch.setenv("RECAT_RL_CACHE", str(pretrained_dirs))
-    e = tiny(vision="siglip", text="t5", vision_lora_rank=0, text_lora_rank=0)
+    e = tiny(vision_backbone="siglip", text_backbone="t5", vision_lora_rank=0, text_lora_rank=0)
     assert e.num_parameters()[1] < e.num_parameters()[0]
     assert e(frames((1,)))[keys.Z].shape == (1, 32)
 
@@ -235,9 +237,9 @@ def test_pretrained_backbone_by_name_from_the_package_cache(pretrained_dirs, mon
 def test_missing_pretrained_path_names_it(tmp_path):
     missing = tmp_path / "no_such_model"
     with pytest.raises(FileNotFoundError, match="no_such_model"):
-        tiny(vision=str(missing))
+        tiny(vision_backbone=str(missing))
     with pytest.raises(FileNotFoundError, match="no_such_model"):
-        tiny(text=str(missing))
+        tiny(text_backbone=str(missing))
 
 
 # -- the instruction cache -------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.envs.torchrl_env import TaskEnvFactory
+from recat_rl.modules.configuration import MemoryConfig
 from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import RecurrentMemory
 from recat_rl.modules.policy import ReCATPolicy, chunk_targets
@@ -49,9 +50,8 @@ def tiny_policy(conditioning: str = "cross_attention", memory: bool = True, **kw
         if memory
         else None
     )
-    decoder = FlowMatchingDecoder.from_preset(
-        "small",
-        action_dim=ACTION_DIM,
+    decoder = FlowMatchingDecoder(
+        ACTION_DIM,
         cond_dim=W,
         d_model=W,
         num_blocks=2,
@@ -209,7 +209,7 @@ def test_presets_build_and_report_parameters():
     assert paper.memory.mixer.d_model == 768 and paper.decoder.horizon == 16
     assert paper.queue.execute == 4 and paper.queue.num_steps == 4
     assert paper.num_parameters()[0] > 100e6
-    memoryless = ReCATPolicy.from_preset("small", action_dim=8, memory=False)
+    memoryless = ReCATPolicy.from_preset("small", memory=MemoryConfig(kind="none"))
     assert memoryless.memory is None and memoryless.decoder.conditioning == "none"
 
 

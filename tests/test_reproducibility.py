@@ -50,7 +50,9 @@ def run(
     train(
         ImitationConfig(
             data=str(demos),
-            policy=PolicyConfig(preset="tiny", image_size=32, memory=memory, decoder_steps=8),
+            policy=PolicyConfig(preset="tiny").override(
+                {"memory.kind": memory, "decoder.decoder_steps": 8}
+            ),
             train=TrainConfig(
                 steps=steps,
                 batch_size=2,

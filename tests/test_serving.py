@@ -21,7 +21,7 @@ from websockets.sync.client import connect
 from recat_rl import keys
 from recat_rl.cli import main
 from recat_rl.envs import make_env
-from recat_rl.modules.configuration import PolicyConfig
+from recat_rl.modules.configuration import MemoryConfig, PolicyConfig
 from recat_rl.serving import (
     PolicyClient,
     ServerRefusedError,
@@ -309,7 +309,7 @@ def test_stepper_rows_are_their_session_alone(family):
     each the actions it gets alone (its own state, is_init and noise); the noise is consumed
     only when a row replans."""
     torch.manual_seed(0)
-    memory = "recat" if family == "recat" else "none"
+    memory = MemoryConfig(kind="recat" if family == "recat" else "none")
     policy = PolicyConfig(policy=family, preset="tiny", memory=memory).build()
     policy.set_normalization({"min": -torch.ones(8), "max": torch.ones(8)}, mode="min_max")
     stepper = SessionStepper(policy)

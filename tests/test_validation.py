@@ -17,7 +17,7 @@ from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.modules.configuration import PolicyConfig
 from recat_rl.nn import build_mixer
 
-FAST = ["--policy.preset", "tiny", "--policy.cameras", "--policy.decoder-steps", "4"]
+FAST = ["--policy.preset", "tiny", "--policy.cameras", "--policy.decoder.decoder-steps", "4"]
 STEPS = ["--train.batch-size", "2", "--train.warmup-steps", "1", "--train.log-every", "1"]
 
 
@@ -118,24 +118,24 @@ def test_build_mixer_refuses_degenerate_options(options, match):
     ("fields", "match"),
     [
         ({"cameras": "side"}, r"got the string 'side' \(write \('side',\)\)"),
-        ({"d_state": 0}, "d_state: expected a positive int or None"),
-        ({"memory_blocks": 0}, "memory_blocks"),
-        ({"execute": -1}, "execute"),
-        ({"memory_dropout": 1.5}, "memory_dropout"),
+        ({"memory.d_state": 0}, "memory.d_state: expected a positive int, got 0"),
+        ({"memory.num_blocks": 0}, "memory.num_blocks"),
+        ({"decoder.execute": -1}, "decoder.execute"),
+        ({"decoder.memory_dropout": 1.5}, "decoder.memory_dropout"),
         ({"cameras": ("side", "side")}, "distinct"),
     ],
 )
 def test_policy_config_refuses_degenerate_fields(fields, match):
     with pytest.raises(ValueError, match=match):
-        PolicyConfig(**fields)
+        PolicyConfig().override(fields)
 
 
 def test_degenerate_cli_option_is_refused_before_the_run_exists(pick, tmp_path, capsys):
     run = tmp_path / "run"
     with pytest.raises(SystemExit) as exc:  # tyro reports the PolicyConfig check as a parse error
-        train(pick, run, "--policy.d-state", "0", "--train.steps", "1")
+        train(pick, run, "--policy.memory.d-state", "0", "--train.steps", "1")
     assert exc.value.code == 2
-    assert "d_state: expected a positive int or None, got 0" in capsys.readouterr().err
+    assert "memory.d_state: expected a positive int, got 0" in capsys.readouterr().err
     assert not run.exists()
 
 
@@ -146,9 +146,11 @@ def test_finished_run_and_mismatch_messages(pick, tmp_path, capsys):
     capsys.readouterr()
     assert train(pick, run, "--train.steps", "1", "--resume") == 0  # was a TypeError
     assert "nothing to train" in capsys.readouterr().out
-    assert train(pick, run, "--train.steps", "2", "--resume", "--policy.memory-blocks", "2") == 2
+    assert (
+        train(pick, run, "--train.steps", "2", "--resume", "--policy.memory.num-blocks", "2") == 2
+    )
     err = capsys.readouterr().err.strip()
-    assert err.endswith("in memory_blocks: 6 -> 2"), err  # only the field that differs
+    assert err.endswith("in memory.num_blocks: 6 -> 2"), err  # only the field that differs
 
 
 def test_divergent_run_ends_with_one_line(pick, tmp_path, capsys):

@@ -225,13 +225,13 @@ def check_fields(part: str, config) -> None:
         ...
         ValueError: decoder.execute: expected a positive int, got -1
     """
-    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    nullable = {f.name for f in dataclasses.fields(config) if "None" in str(f.type)}
     for name in _POSITIVE.get(part, ()):
         value = getattr(config, name)
-        if value is None and defaults[name] is None:
+        if value is None and name in nullable:
             continue
         if not _is_int(value) or value < 1:
-            hint = " or None" if defaults[name] is None and name not in _preset_names(part) else ""
+            hint = " or None" if name in nullable and name not in _preset_names(part) else ""
             raise ValueError(f"{part}.{name}: expected a positive int{hint}, got {value!r}")
     for name in _NON_NEGATIVE.get(part, ()):
         value = getattr(config, name)

@@ -233,12 +233,19 @@ class ObservationEncoder(TensorDictModuleBase):
 
     @classmethod
     def from_preset(
-        cls, name: str, *, cameras: Sequence[str] = ("side", "wrist"), state_dim: int = 8, **fields
+        cls,
+        name: str,
+        *,
+        cameras: Sequence[str] = ("side", "wrist"),
+        state_dim: int = 8,
+        in_keys: Sequence | None = None,
+        out_keys: Sequence | None = None,
+        **fields,
     ) -> ObservationEncoder:
         """The encoder of ``PRESETS[name]`` with any :class:`EncoderConfig` field set by
         keyword, e.g. ``vision_backbone="/models/siglip", text_backbone="/models/t5"``."""
         config = dataclasses.replace(PRESETS[name].encoder, **fields)
-        return cls(config, cameras=cameras, state_dim=state_dim)
+        return cls(config, cameras=cameras, state_dim=state_dim, in_keys=in_keys, out_keys=out_keys)
 
     def train(self, mode: bool = True) -> ObservationEncoder:
         """As ``nn.Module.train``, but frozen backbones stay in eval mode."""
