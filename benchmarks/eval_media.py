@@ -74,7 +74,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.repeats, args.max_steps = 2, 60
-    policy = PolicyConfig(preset="tiny", image_size=32).build()
+    policy = PolicyConfig(preset="tiny").build()  # 32 px images
     home = torch.tensor([*HOME, MAX_WIDTH], dtype=torch.float32)  # actions near the home pose
     policy.set_normalization({"mean": home, "std": torch.full_like(home, 0.05)}, "mean_std")
     options = {"image_size": 32, "layout_seed": 0}

@@ -60,7 +60,7 @@ def _worker(args: argparse.Namespace) -> dict:
     import recat_rl
     from recat_rl import keys
     from recat_rl.data.dataset import dataset_stats
-    from recat_rl.modules.configuration import PolicyConfig
+    from recat_rl.modules.configuration import DecoderConfig, PolicyConfig
     from recat_rl.training.config import TrainConfig
     from recat_rl.training.data import EpisodeBatches
     from recat_rl.training.methods import method_config
@@ -69,7 +69,7 @@ def _worker(args: argparse.Namespace) -> dict:
     opts = json.loads(args.options)
     torch.manual_seed(args.seed)
     data = EpisodeBatches(args.data, opts["batch_size"])
-    base = PolicyConfig(preset="tiny", image_size=32, decoder_steps=opts["decoder_steps"])
+    base = PolicyConfig(preset="tiny", decoder=DecoderConfig(decoder_steps=opts["decoder_steps"]))
     config = method_config(args.method, base).for_data(data)
     policy = config.build()
     policy.set_normalization(dataset_stats(args.data)[keys.ACTION])

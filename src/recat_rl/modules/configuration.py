@@ -245,10 +245,10 @@ def check_fields(part: str, config) -> None:
             or not 0 <= dropout < 1
         ):
             raise ValueError(f"decoder.memory_dropout: expected a float in [0, 1), got {dropout!r}")
-        if config.conditioning not in CONDITIONINGS[:-1]:  # "none": memory.kind none sets it
+        variants = [c for c in CONDITIONINGS if c != "none"]  # memory.kind none sets "none"
+        if config.conditioning not in variants:
             raise ValueError(
-                f"decoder.conditioning: unknown {config.conditioning!r}; expected one of "
-                f"{list(CONDITIONINGS[:-1])}"
+                f"decoder.conditioning: unknown {config.conditioning!r}; expected one of {variants}"
             )
     if part == "encoder" and isinstance(config.pattern, str) and not config.pattern:
         raise ValueError("encoder.pattern: expected a pattern name or mixer names, got ''")

@@ -1,7 +1,7 @@
 """``recat-rl train``: imitation of a demonstration dataset (see :mod:`.imitation`).
 
     recat-rl train --data demos/count --train.steps 2000 --train.out-dir runs/count
-    recat-rl train --data demos/count --policy.memory none --train.out-dir runs/count_nomem
+    recat-rl train --data demos/count --policy.memory.kind none --train.out-dir runs/count_nomem
     recat-rl train --train.out-dir runs/count --resume True     # continue a run
     recat-rl train --data demos/count --policy.preset tiny --policy.memory.max-context 4096 \
         --policy.memory.rule gated_deltanet2
