@@ -120,7 +120,8 @@ def test_override_takes_dotted_keys_and_nested_dicts_and_names_unknown_fields():
 
 
 def test_methods_override_nested_fields():
-    base = PolicyConfig(preset="tiny")
+    memory = MemoryConfig(max_context=77, history_stride=3, retrieval_every=5)
+    base = PolicyConfig(preset="tiny", memory=memory, cameras=("side",))
     for name, changes in METHODS.items():
         cfg = method_config(name, base)
         for key, value in cfg.flat_dict().items():
