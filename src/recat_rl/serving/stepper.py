@@ -84,9 +84,7 @@ class SessionStepper:
         encoder = policy.encoder
         self.cameras = tuple(encoder.cameras)
         self.image_size = int(encoder.image_size)
-        # ObservationEncoder keeps it in its config, the Diffusion Policy encoder as an attribute
-        config = getattr(encoder, "config", encoder)
-        self.state_dim = int(config.state_dim)
+        self.state_dim = int(encoder.state_dim)
         self.noise_shape = (policy.decoder.horizon, policy.decoder.action_dim)
 
     def spec(self) -> dict:
