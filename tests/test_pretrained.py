@@ -43,12 +43,12 @@ STATS = {
     "max": torch.linspace(0.5, 2.0, 8),
 }
 CONFIGS = {
-    "recat": dict(preset="tiny"),
-    "no_memory": dict(preset="tiny", memory="none"),
-    "gated_retrieval": dict(preset="tiny", memory="gated_retrieval", retrieval_every=2),
-    "short_history": dict(preset="tiny", memory="short_history", history_stride=2),
-    "dp": dict(preset="tiny", policy="diffusion", memory="none"),
-    "dp_h": dict(preset="tiny", policy="diffusion", memory="short_history", history_window=2),
+    "recat": {},
+    "no_memory": {"memory.kind": "none"},
+    "gated_retrieval": {"memory.kind": "gated_retrieval", "memory.retrieval_every": 2},
+    "short_history": {"memory.kind": "short_history", "memory.history_stride": 2},
+    "dp": {"policy": "diffusion", "memory.kind": "none"},
+    "dp_h": {"policy": "diffusion", "memory.kind": "short_history", "memory.history_window": 2},
 }
 # the tiny recat policy's config.json as the previous format wrote it (runs/demo/count/recat)
 OLD_CONFIG = {
@@ -78,7 +78,7 @@ OLD_CONFIG = {
 
 def build(name: str, seed: int = 0) -> ChunkedPolicy:
     torch.manual_seed(seed)
-    policy = PolicyConfig(**CONFIGS[name]).build()
+    policy = PolicyConfig(preset="tiny").override(CONFIGS[name]).build()
     policy.set_normalization(STATS)
     return policy.eval()
 
@@ -239,7 +239,7 @@ from recat_rl.modules.configuration import PolicyConfig
 policies = []
 for seed, execute in ((0, 4), (1, 2)):
     torch.manual_seed(seed)
-    policies.append(PolicyConfig(preset="tiny", execute=execute).build())
+    policies.append(PolicyConfig(preset="tiny").override({"decoder.execute": execute}).build())
 for i in range(10**6):
     policies[i % 2].save_pretrained(sys.argv[1])
     print(i, flush=True)
@@ -251,7 +251,9 @@ def test_a_save_killed_at_any_time_leaves_the_old_or_the_new_folder(tmp_path):
     expected = {}
     for seed, execute in ((0, 4), (1, 2)):
         torch.manual_seed(seed)
-        expected[execute] = PolicyConfig(preset="tiny", execute=execute).build()
+        expected[execute] = (
+            PolicyConfig(preset="tiny").override({"decoder.execute": execute}).build()
+        )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     for kill_after, delay in ((2, 0.0), (3, 0.017)):
         proc = subprocess.Popen(
@@ -265,7 +267,7 @@ def test_a_save_killed_at_any_time_leaves_the_old_or_the_new_folder(tmp_path):
         proc.stdout.close()
         if target.exists():  # else killed between the two renames: the next save repairs it
             loaded = ChunkedPolicy.from_pretrained(target)
-            assert_same_state(loaded, expected[loaded.config.to_dict()["execute"]])
+            assert_same_state(loaded, expected[loaded.config.decoder.execute])
         expected[4].save_pretrained(target)  # and a later save succeeds, cleaning up
         assert sorted(p.name for p in tmp_path.iterdir()) == ["p"]
 

@@ -27,7 +27,14 @@ def run(tmp_path_factory):
     collect = ["collect", "--task", "count", "--episodes", "2", "--out", str(demos), *ENV]
     assert main([*collect, "--instruction", SHORT_INSTRUCTION, "--no-progress"]) == 0
     train = ["train", "--data", str(demos), "--train.out-dir", str(run), "--train.steps", "1"]
-    tiny = ["--policy.preset", "tiny", "--policy.image-size", "32", "--train.batch-size", "2"]
+    tiny = [
+        "--policy.preset",
+        "tiny",
+        "--policy.encoder.image-size",
+        "32",
+        "--train.batch-size",
+        "2",
+    ]
     assert main([*train, *tiny, "--train.warmup-steps", "1", "--train.log-every", "1"]) == 0
     return run
 

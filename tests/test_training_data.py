@@ -54,8 +54,10 @@ def padded_episodes(root, picks: list[int]) -> TensorDict:
     return batch
 
 
-def policy_for(batches: EpisodeBatches, root, **options):
-    config = PolicyConfig(preset="tiny", image_size=16, decoder_steps=8, **options)
+def policy_for(batches: EpisodeBatches, root, **changes):
+    config = PolicyConfig(preset="tiny").override(
+        {"encoder.image_size": 16, "decoder.decoder_steps": 8, **changes}
+    )
     torch.manual_seed(0)
     policy = config.for_data(batches).build()
     policy.set_normalization(dataset_stats(root)[keys.ACTION])
@@ -97,7 +99,7 @@ def test_the_loss_on_a_batch_is_the_loss_of_before(demos, family):
     batch = mixed_batch(batches, demos)
     ref = padded_episodes(demos, batch["episode"][:, 0].tolist())
     memory = "recat" if family == "recat" else "none"
-    policy = policy_for(batches, demos, policy=family, memory=memory)
+    policy = policy_for(batches, demos, **{"policy": family, "memory.kind": memory})
     loss = ReCATLoss(policy)
     torch.manual_seed(1)
     before = policy.loss(ref)

@@ -178,9 +178,9 @@ class ProbeRecorder:
 
     Examples:
         >>> import torch
-        >>> from recat_rl.modules.configuration import PolicyConfig
-        >>> policy = PolicyConfig(preset="tiny", image_size=32, action_dim=8, state_dim=8,
-        ...                       cameras=("side", "wrist")).build()
+        >>> from recat_rl.modules.configuration import EncoderConfig, PolicyConfig
+        >>> policy = PolicyConfig(preset="tiny", encoder=EncoderConfig(image_size=32), action_dim=8,
+        ...                       state_dim=8, cameras=("side", "wrist")).build()
         >>> policy.set_normalization({"mean": torch.zeros(8), "std": torch.ones(8)})
         >>> with ProbeRecorder(policy, "count") as rec:
         ...     _ = run_episodes(rec, "count", episodes=1, num_envs=1, max_steps=3,
