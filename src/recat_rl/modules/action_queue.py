@@ -2,13 +2,18 @@
 
 Per row and control step (docs/design.md, "Policy step semantics"):
 
-* if the row starts an episode (``is_init``) or has executed ``k`` actions of its chunk, the
-  decoder samples a new chunk ``A [K, d_a]`` from ``(z_t, m_t)`` (N Euler steps of the flow,
-  noise from the policy's seedable generator), un-normalized with the dataset statistics;
+* if the row's queue is empty (it starts an episode, or has executed ``k`` actions of its
+  chunk), the decoder samples a new chunk ``A [K, d_a]`` from ``(z_t, m_t)`` (N Euler steps of
+  the flow, noise from the policy's seedable generator), un-normalized with the dataset
+  statistics;
 * the row emits ``action = A[position]`` and advances ``position``.
 
 State (per row, under ``("recat", "queue")``): ``"chunk" [K, d_a]`` the chunk being executed,
-``"position" []`` the index of the next action to emit (``k`` means "empty"). The module writes
+``"position" []`` the index of the next action to emit; ``0`` (the zero state every episode
+starts from: the primer's, or the one :class:`~recat_rl.modules.recurrent.RecurrentModule`
+sets at ``is_init``) and ``k`` mean "empty", since a row that replans emits ``A[0]`` and stores
+``1``. The base owns the modes, ``is_init``, state reads and the write-back; in recurrent mode
+the queue steps through time (the default ``sequence``). The module writes
 ``"action"``, ``("vla_action", "chunk")`` (the chunk being executed, for every row),
 ``("recat", "queue", "replanned")`` (bool: this row sampled a new chunk at this step) and the
 updated state under ``"next"``. An optional ``("recat", "queue", "noise") [K, d_a]`` per row is
@@ -35,12 +40,9 @@ Examples:
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Unbounded
-from torchrl.envs import TensorDictPrimer
 
 from recat_rl import keys
+from recat_rl.modules.recurrent import RecurrentModule, Tensors
 from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
 from recat_rl.nn.normalizer import ActionNormalizer
 
@@ -50,7 +52,7 @@ REPLANNED = (*keys.QUEUE, "replanned")
 QUEUE_NOISE = (*keys.QUEUE, "noise")
 
 
-class ChunkedActionQueue(TensorDictModuleBase):
+class ChunkedActionQueue(RecurrentModule):
     """Per-row action queues over a :class:`FlowMatchingDecoder`; see the module docstring.
 
     Args:
@@ -75,7 +77,6 @@ class ChunkedActionQueue(TensorDictModuleBase):
         m_key=keys.M,
         m_valid_key=None,
     ) -> None:
-        super().__init__()
         if not 1 <= execute <= decoder.horizon:
             raise ValueError(
                 f"execute: expected 1 <= k <= K={decoder.horizon} (the chunk length), got {execute}"
@@ -87,88 +88,49 @@ class ChunkedActionQueue(TensorDictModuleBase):
                 f"normalizer: statistics of dimension {normalizer.action_dim} do not match the "
                 f"decoder's action_dim={decoder.action_dim}"
             )
+        conditioning = [k for k in (z_key, m_key, m_valid_key) if k is not None]
+        K, d = decoder.horizon, decoder.action_dim
+        super().__init__(
+            dict.fromkeys(conditioning),  # shapes checked by the decoder
+            [keys.ACTION, keys.ACTION_CHUNK, REPLANNED],
+            {QUEUE_CHUNK: ((K, d), torch.float32), QUEUE_POSITION: ((), torch.long)},
+            optional_inputs=[QUEUE_NOISE],
+        )
         self.decoder, self.normalizer = decoder, normalizer
         self.execute, self.num_steps = execute, num_steps
         self.z_key, self.m_key, self.m_valid_key = z_key, m_key, m_valid_key
         self.generator = torch.Generator()
         self.decoder_calls = 0  # number of decoder.sample calls (each on the rows that replan)
-        self.in_keys = [
-            z_key,
-            *([m_key] if m_key is not None else []),
-            *([m_valid_key] if m_valid_key is not None else []),
-            keys.IS_INIT,
-            QUEUE_CHUNK,
-            QUEUE_POSITION,
-        ]
-        self.out_keys = [
-            keys.ACTION,
-            keys.ACTION_CHUNK,
-            REPLANNED,
-            ("next", *QUEUE_CHUNK),
-            ("next", *QUEUE_POSITION),
-        ]
 
     def seed(self, seed: int) -> None:
         """Seed the sampling noise: the same seed gives the same rollout."""
         self.generator.manual_seed(seed)
 
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """The queue state (``position = 0`` with ``is_init`` forces a first plan)."""
-        K, d = self.decoder.horizon, self.decoder.action_dim
-        return TensorDictPrimer(
-            {
-                QUEUE_CHUNK: Unbounded(shape=(K, d)),
-                QUEUE_POSITION: Unbounded(shape=(), dtype=torch.long),
-            },
-            expand_specs=True,
-        )
-
-    def _get(self, td: TensorDictBase, key, shape: tuple) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(
-                f"{key!r}: missing; add the policy's make_tensordict_primer() to the env"
-            )
-        if tuple(value.shape) != shape:
-            raise ValueError(f"{key!r}: expected shape {list(shape)}, got {list(value.shape)}")
-        return value
-
     @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        td = tensordict.reshape(-1)
-        n, K, d = td.shape[0], self.decoder.horizon, self.decoder.action_dim
+    def step(self, inputs: Tensors, state: Tensors) -> tuple[Tensors, Tensors]:
+        """Replan the rows whose queue is empty, then emit every row's next action."""
         if not self.normalizer.fitted:
             raise ValueError(
                 "normalizer: action statistics missing at inference; fit the policy on a dataset "
                 "or load a checkpoint that carries them"
             )
-        chunk = self._get(td, QUEUE_CHUNK, (n, K, d)).clone()
-        position = self._get(td, QUEUE_POSITION, (n,)).clone()
-        is_init = td.get(keys.IS_INIT).reshape(n)
-        replan = is_init | (position >= self.execute)
+        chunk, position = state[QUEUE_CHUNK].clone(), state[QUEUE_POSITION].clone()
+        n = position.shape[0]
+        replan = (position == 0) | (position >= self.execute)
         rows = replan.nonzero().squeeze(-1)
         if rows.numel():
-            z = td.get(self.z_key)[rows]
-            m = td.get(self.m_key)[rows] if self.m_key is not None else None
+            z = inputs[self.z_key][rows]
+            m = inputs[self.m_key][rows] if self.m_key is not None else None
             g = self.generator if z.device.type == "cpu" else None
             options = {}
             if self.m_valid_key is not None:
-                options["m_pad"] = ~td.get(self.m_valid_key)[rows]
-            noise = td.get(QUEUE_NOISE, None)
-            if noise is not None:
-                options["noise"] = noise[rows].to(device=z.device, dtype=z.dtype)
+                options["m_pad"] = ~inputs[self.m_valid_key][rows]
+            if QUEUE_NOISE in inputs:
+                options["noise"] = inputs[QUEUE_NOISE][rows].to(device=z.device, dtype=z.dtype)
             sampled = self.decoder.sample(z, m, num_steps=self.num_steps, generator=g, **options)
             chunk[rows] = self.normalizer.unnormalize(sampled).to(chunk.dtype)
             position[rows] = 0
             self.decoder_calls += 1
         action = chunk[torch.arange(n), position]
-        out = {
-            keys.ACTION: action,
-            keys.ACTION_CHUNK: chunk,
-            REPLANNED: replan,
-            ("next", *QUEUE_CHUNK): chunk,
-            ("next", *QUEUE_POSITION): position + 1,
-        }
-        for key, value in out.items():
-            tensordict.set(key, value.reshape(tensordict.shape + value.shape[1:]))
-        return tensordict
+        outputs = {keys.ACTION: action, keys.ACTION_CHUNK: chunk, REPLANNED: replan}
+        return outputs, {QUEUE_CHUNK: chunk, QUEUE_POSITION: position + 1}

@@ -42,12 +42,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import Compose
 from torchrl.modules import set_recurrent_mode
+from torchrl.modules.utils import get_primers_from_module
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.encoder import ObservationEncoder
 from recat_rl.modules.memory import MEMORY_KINDS, RecurrentMemory, build_memory
-from recat_rl.modules.memory_cell import without_next_state
+from recat_rl.modules.recurrent import without_next_state
 from recat_rl.nn import parameter_counts
 from recat_rl.nn.decoder.transformer import FlowMatchingDecoder
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
@@ -137,15 +138,13 @@ class ChunkedPolicy(TensorDictSequential):
         """Seed the sampling noise of the decoder: the same seed gives the same rollout."""
         self.queue.seed(seed)
 
+    _owns_tensordict_primers = True  # get_primers_from_module(policy) asks only the method below
+
     def make_tensordict_primer(self) -> Compose:
-        """Primers of every stateful part, in order (memory or history, then the queue)."""
-        return Compose(
-            *[
-                m.make_tensordict_primer()
-                for m in self.module
-                if hasattr(m, "make_tensordict_primer")
-            ]
-        )
+        """Primers of every stateful part, in order (memory or history, then the queue), as
+        :func:`torchrl.modules.utils.get_primers_from_module` collects them."""
+        found = get_primers_from_module(self.module, warn=False)
+        return found if isinstance(found, Compose) else Compose(*[] if found is None else [found])
 
 
 class ReCATPolicy(ChunkedPolicy):

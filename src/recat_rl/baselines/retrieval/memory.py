@@ -13,12 +13,11 @@ step ``t`` reads the last ``capacity`` written features of steps ``< t`` of its 
 ``("recat", "retrieval", "count") [*B]``; written to ``("next", key)``, zeroed at
 ``"is_init"``.
 
-Recurrent mode (``[B, T]``, :func:`~torchrl.modules.set_recurrent_mode`) projects keys and
+Its ``sequence`` (recurrent mode, :func:`~torchrl.modules.set_recurrent_mode`) projects keys and
 values once over ``[stored store (C), z_0 .. z_{T-1}]`` and gathers, for every step, the ``C``
-entries its store holds: no loop over time. Rows start from their stored state and every later
-``is_init`` starts a new episode; the ``"next"`` store is exact at each row's last step (zero
-elsewhere), the ``"next"`` count everywhere. In eval mode (hard gate) recurrent and step-by-step
-outputs agree to float tolerance.
+entries its store holds: no loop over time. Modes, ``is_init``, state reads and the
+``("next", key)`` write-back are :class:`~recat_rl.modules.recurrent.RecurrentModule`'s. In eval
+mode (hard gate) recurrent and step-by-step outputs agree to float tolerance.
 
 Examples:
     >>> import torch
@@ -36,15 +35,15 @@ Examples:
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from recat_rl import keys
-from recat_rl.baselines.history import EpisodeState, episode_steps, gather_steps
+from recat_rl.baselines.history import episode_steps, gather_steps
 from recat_rl.baselines.retrieval.attention import GatedRetrieval
+from recat_rl.modules.recurrent import RecurrentModule, Tensors
 
 
-class GatedRetrievalMemory(EpisodeState):
+class GatedRetrievalMemory(RecurrentModule):
     """Store of past features + :class:`~recat_rl.baselines.retrieval.attention.GatedRetrieval` (module
     docstring).
 
@@ -74,14 +73,16 @@ class GatedRetrievalMemory(EpisodeState):
         for name, value in (("capacity", capacity), ("write_every", write_every)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
-        specs = {store_key: ((capacity, width), torch.float32), count_key: ((), torch.long)}
-        super().__init__(in_key, is_init_key, specs, width)
+        super().__init__(
+            {in_key: (width,)},
+            [out_key, gate_key],
+            {store_key: ((capacity, width), torch.float32), count_key: ((), torch.long)},
+            is_init_key=is_init_key,
+        )
         self.retrieval = GatedRetrieval(width, num_heads=num_heads, temperature=temperature)
-        self.capacity, self.write_every = capacity, write_every
-        self.out_key, self.gate_key = out_key, gate_key
+        self.width, self.capacity, self.write_every = width, capacity, write_every
+        self.in_key, self.out_key, self.gate_key = in_key, out_key, gate_key
         self.store_key, self.count_key = store_key, count_key
-        self.in_keys = [in_key, is_init_key, store_key, count_key]
-        self.out_keys = [out_key, gate_key, ("next", *store_key), ("next", *count_key)]
 
     @property
     def d_model(self) -> int:
@@ -94,8 +95,9 @@ class GatedRetrievalMemory(EpisodeState):
         n = writes.unsqueeze(-1) - 1 - (writes.unsqueeze(-1) - 1 - r) % self.capacity
         return n, n >= 0
 
-    def _step(self, td: TensorDictBase, z: torch.Tensor, state: dict) -> dict:
-        store, count = state[self.store_key], state[self.count_key]
+    def step(self, inputs: Tensors, state: Tensors) -> tuple[Tensors, Tensors]:
+        """Read the store by gated cross-attention, then write ``z_t`` on a write step."""
+        z, store, count = inputs[self.in_key], state[self.store_key], state[self.count_key]
         w = self.write_every
         writes = (count + w - 1) // w  # writes at steps 0, w, ... < count
         _, valid = self._slots(writes)
@@ -103,25 +105,21 @@ class GatedRetrievalMemory(EpisodeState):
         rows = torch.nonzero(count % w == 0).squeeze(-1)
         new = store.clone()
         new[rows, writes[rows] % self.capacity] = z[rows].to(new.dtype)
-        return {
-            self.out_key: m,
-            self.gate_key: g,
-            ("next", *self.store_key): new,
-            ("next", *self.count_key): count + 1,
-        }
+        return {self.out_key: m, self.gate_key: g}, {self.store_key: new, self.count_key: count + 1}
 
-    def _sequence(
-        self, td: TensorDictBase, z: torch.Tensor, is_init: torch.Tensor, state0: dict
-    ) -> dict:
-        store0, count0 = state0[self.store_key], state0[self.count_key]
-        N, T, D = z.shape
+    def sequence(
+        self, inputs: Tensors, state0: Tensors, reset: torch.Tensor | None
+    ) -> tuple[Tensors, Tensors]:
+        """Every step's read by one projection of the stored store and ``z_0 .. z_{T-1}``."""
+        z, store0, count0 = inputs[self.in_key], state0[self.store_key], state0[self.count_key]
+        N, T, _ = z.shape
         C, w = self.capacity, self.write_every
         dev = z.device
         # ext[:, k] for k < C: the stored entry of write number n0 - C + k; then z_0 .. z_T-1
         n0 = ((count0 + w - 1) // w).view(N, 1)
         past = gather_steps(store0, (n0 - C + torch.arange(C, device=dev)) % C)
         kv = self.retrieval.keys_values(torch.cat([past.to(z.dtype), z], dim=1))
-        tau = episode_steps(is_init, count0)
+        tau = episode_steps(reset, count0, T)
         pos = torch.arange(T, device=dev).expand(N, T)
 
         def index(writes, t, tau):  # ext index and validity of every slot's entry
@@ -137,14 +135,8 @@ class GatedRetrievalMemory(EpisodeState):
         end = tau[:, -1]
         i_end, valid_end = index(end // w + 1, pos[:, -1], end)  # after the last step's write
         last = gather_steps(ext, i_end).masked_fill(~valid_end.unsqueeze(-1), 0.0)
-        grid = torch.zeros(N, T, C, D, dtype=store0.dtype, device=dev)
-        grid[:, -1] = last.to(store0.dtype)
-        return {
-            self.out_key: m,
-            self.gate_key: g,
-            ("next", *self.store_key): grid,
-            ("next", *self.count_key): tau + 1,
-        }
+        final = {self.store_key: last.to(store0.dtype), self.count_key: end + 1}
+        return {self.out_key: m, self.gate_key: g}, final
 
     def extra_repr(self) -> str:
         return f"width={self.width}, capacity={self.capacity}, write_every={self.write_every}"
