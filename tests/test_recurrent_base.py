@@ -18,6 +18,7 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.modules.utils import get_primers_from_module
 
 from recat_rl.envs.cue_recall import CueRecallEnv
+from recat_rl.modules.policy import ReCATPolicy
 from recat_rl.modules.recurrent import RecurrentModule, without_next_state
 
 D, CUES = 4, 2
@@ -140,6 +141,13 @@ def test_slice_sampler_sample_flat_and_batched(kind):
     out = replay(policy, batched)
     torch.testing.assert_close(out_flat["y"], flat["y"], **TOL)
     torch.testing.assert_close(out["y"].reshape(-1, D), flat["y"], **TOL)
+    assert not batched["is_init"][:, 1:].any()  # one piece per row: one sequence call
+    for k in module.state_keys():  # exact at each row's last step, zero elsewhere
+        want = batched[("next", *k)][:, -1]
+        torch.testing.assert_close(out[("next", *k)][:, -1], want, **TOL)
+        assert not out[("next", *k)][:, :-1].any()
+    with without_next_state(policy):  # carried states at the inner slice starts: still pieces
+        torch.testing.assert_close(replay(policy, flat)["y"], flat["y"], **TOL)
 
 
 def sequence_td(B: int, T: int, resets: dict[int, list[int]]) -> TensorDict:
@@ -239,3 +247,14 @@ def test_primer_and_keys():
     zero = primer.primers.zero()
     assert zero[SUM].shape == (D,) and zero[COUNT].dtype == torch.long
     assert module.state_keys(include_next=True) == [SUM, COUNT, ("next", *SUM), ("next", *COUNT)]
+
+
+def test_policy_primers_are_collected_once_with_torchrl():
+    policy = ReCATPolicy.from_preset("tiny", action_dim=2, cameras=("side",), state_dim=3)
+    state = [*policy.memory.state_keys(), *policy.queue.state_keys()]
+
+    def primed(compose) -> list:
+        return [k for t in compose for k in t.primers.keys(True, True)]
+
+    assert primed(policy.make_tensordict_primer()) == state  # memory, then the queue
+    assert primed(get_primers_from_module(policy)) == state  # the policy's, not twice
