@@ -122,6 +122,14 @@ class RecurrentModule(TensorDictModuleBase):
 
     ``in_keys`` are the inputs, ``is_init_key`` and the state keys; ``out_keys`` the outputs and
     the ``("next", key)`` of every state key.
+
+    Examples:
+        >>> from recat_rl.baselines.history import ShortHistory  # a subclass
+        >>> hist = ShortHistory(4, window=3, stride=2)
+        >>> hist.in_keys[:2], hist.state_keys()
+        ([('recat', 'z'), 'is_init'], [('recat', 'history', 'buffer'), ('recat', 'history', 'count')])
+        >>> hist.make_tensordict_primer().primers.zero()["recat", "history", "buffer"].shape
+        torch.Size([4, 4])
     """
 
     def __init__(
