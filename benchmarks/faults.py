@@ -59,7 +59,7 @@ from recat_rl.training.checkpoint import latest_checkpoint, list_checkpoints, lo
 from recat_rl.training.data import EpisodeBatches
 
 TASK = ["--task", "pick_place", "--image-size", "16", "--no-render-images", "--no-progress"]
-POLICY = ["--policy.preset", "tiny", "--policy.cameras", "--policy.decoder-steps", "4"]
+POLICY = ["--policy.preset", "tiny", "--policy.cameras", "--policy.decoder.decoder-steps", "4"]
 TRAIN = ["--train.batch-size", "2", "--train.warmup-steps", "1", "--train.log-every", "1"]
 
 
