@@ -340,3 +340,14 @@ def test_evaluation_and_serving_load_policies_without_importing_training():
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+def test_a_normalization_mode_set_after_building_is_saved(tmp_path):
+    """``set_normalization(stats, mode=...)`` after ``build()`` reaches ``config.json``: the
+    loaded policy un-normalizes with the same mode (not the one it was built with)."""
+    policy = PolicyConfig(preset="tiny").build()
+    stats = {"min": -torch.ones(8), "max": torch.ones(8), "mean": torch.zeros(8),
+             "std": torch.ones(8)}  # fmt: skip
+    policy.set_normalization(stats, mode="min_max")
+    loaded = ChunkedPolicy.from_pretrained(policy.save_pretrained(tmp_path / "p"))
+    assert loaded.normalizer.mode == "min_max" == loaded.config.normalization

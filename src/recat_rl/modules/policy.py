@@ -35,6 +35,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -268,11 +269,15 @@ class ReCATPolicy(ChunkedPolicy):
 
     def set_normalization(self, stats: Mapping[str, torch.Tensor], mode: str | None = None) -> None:
         """Load action statistics (``mean``/``std``, ``min``/``max`` or ``q01``/``q99``) into the
-        model; a dimension other than the policy's ``action_dim`` is an error."""
+        model; a dimension other than the policy's ``action_dim`` is an error. A new ``mode``
+        is recorded in ``policy.config`` too, so that :meth:`save_pretrained` saves it."""
         if mode is not None:
             if mode not in MODES:
                 raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
             self.normalizer.mode = mode
+            config = getattr(self, "config", None)
+            if config is not None and config.normalization != mode:
+                self.config = dataclasses.replace(config, normalization=mode)
         self.normalizer.set_stats(dict(stats))
 
     # -- training ----------------------------------------------------------------------
