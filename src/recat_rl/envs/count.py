@@ -211,6 +211,11 @@ class CountEnv(PandaTaskEnv):
         plan.go(*self.pot_xy, HOVER, OPEN, 4)
 
     @classmethod
+    def progress_caption(cls, stages: Stages) -> str:
+        """``"scoops: <made> of <instructed>"``."""
+        return f"scoops: {stages['scoops']} of {stages['count_target']}"
+
+    @classmethod
     def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
         """The paper's *Plant* columns (its names in brackets): ``scoops_none`` no scoop
         ["0 scoops"], ``scoops_under`` 1 .. N-1 scoops ["1 scoop"], ``scoops_exact`` N scoops

@@ -134,6 +134,13 @@ class RecallEnv(PandaTaskEnv):
         plan.go(*self.start_xy, HOVER, OPEN, 4)
 
     @classmethod
+    def progress_caption(cls, stages: Stages) -> str:
+        """Once returned, how far from its start the sponge was put back; else nothing."""
+        if not stages.get("returned"):
+            return ""
+        return f"returned {100 * stages['return_error']:.1f} cm from its start"
+
+    @classmethod
     def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
         """The paper's *Sponge* columns (its names in brackets): ``on_plate`` ["Pick sponge,
         put on plate"], ``returned_wrong`` ["Returned to wrong position"], ``success``

@@ -114,3 +114,18 @@ class StagedTask:
         the labels (e.g. the instructed count). Default: :func:`boolean_columns` of the boolean
         :attr:`stage_fields`."""
         return boolean_columns(k for k, kind in cls.stage_fields.items() if kind is bool)
+
+    @classmethod
+    def progress_caption(cls, stages: Stages) -> str:
+        """The task's progress so far, in words, for video captions (``""``: none to show).
+        Default: every numeric stage field, ``"name: value"``.
+
+        Examples:
+            >>> StagedTask.progress_caption({"scoops": 1, "tool_down": False})
+            'scoops: 1'
+        """
+        return ", ".join(
+            f"{k.replace('_', ' ')}: {v:g}"
+            for k, v in stages.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+        )

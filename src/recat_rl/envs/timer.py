@@ -180,6 +180,11 @@ class TimerEnv(PandaTaskEnv):
         plan.go(*self.stove_xy, HOVER, OPEN, 4)
 
     @classmethod
+    def progress_caption(cls, stages: Stages) -> str:
+        """``"waited: <s> s of <target> s"``."""
+        return f"waited: {stages['wait_s']:.1f} s of {stages['wait_target']:g} s"
+
+    @classmethod
     def stage_columns(cls, episodes: Sequence[Stages]) -> list[StageColumn]:
         """The paper's *Pot timer* columns (its names in brackets): ``pot_on_stove``,
         ``wait_early`` ["No wait": left the wait before the window], ``wait_late`` ["Wrong

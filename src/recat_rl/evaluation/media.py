@@ -27,6 +27,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from recat_rl.envs.registry import task_class
+from recat_rl.envs.stages import StagedTask
 from recat_rl.evaluation.metrics import wilson_interval
 from recat_rl.evaluation.rollout import EpisodeResult
 from recat_rl.evaluation.stages import TASK_LABELS, stage_columns, task_columns
@@ -188,19 +190,9 @@ class Caption(NamedTuple):
 
 
 def _progress(task: str, stages: Mapping[str, Any]) -> str:
-    """The task's count so far, in words (empty when the task has none to show)."""
-    if task == "count":
-        return f"scoops: {stages['scoops']} of {stages['count_target']}"
-    if task == "timer":
-        return f"waited: {stages['wait_s']:.1f} s of {stages['wait_target']:g} s"
-    if task == "recall" and stages.get("returned"):
-        return f"returned {100 * stages['return_error']:.1f} cm from its start"
-    numbers = [
-        f"{k.replace('_', ' ')}: {v:g}"
-        for k, v in stages.items()
-        if isinstance(v, (int, float)) and not isinstance(v, bool)
-    ]
-    return ", ".join(numbers)
+    """The task class's :meth:`~recat_rl.envs.stages.StagedTask.progress_caption` (the default
+    one for a name that is no registered task)."""
+    return (task_class(task) or StagedTask).progress_caption(stages)
 
 
 def stage_reached(task: str, stages: Mapping[str, Any]) -> str:

@@ -50,7 +50,6 @@ Examples:
 
 from __future__ import annotations
 
-import importlib
 import inspect
 import math
 import resource
@@ -60,7 +59,6 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -73,7 +71,7 @@ from recat_rl import keys
 from recat_rl.envs import make_env
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.recording import VIDEO_FRAME, check_video_size
-from recat_rl.envs.registry import gym_id, is_maniskill, maniskill_id, task_name
+from recat_rl.envs.registry import TASKS, is_maniskill, task_class, task_name
 from recat_rl.evaluation.metrics import joint_sparc
 
 SIDE = keys.image("side")
@@ -138,13 +136,11 @@ def _stages(td: TensorDictBase, fields: dict[str, type]) -> dict[str, bool | int
 
 
 def stage_fields(task: str) -> dict[str, type]:
-    """The stage fields (name -> type) that ``task`` reports in ``info``."""
-    if is_maniskill(task):
-        from recat_rl.envs.maniskill.env import task_class
-
-        return dict(getattr(task_class(maniskill_id(task)), "stage_fields", {}))
-    module, _, name = gym.spec(gym_id(task)).entry_point.partition(":")
-    return dict(getattr(importlib.import_module(module), name).stage_fields)
+    """The stage fields (name -> type) that ``task`` reports in ``info`` (its class's)."""
+    cls = task_class(task)
+    if cls is None:
+        raise ValueError(f"task: {task!r} is no registered task; expected one of {list(TASKS)}")
+    return dict(getattr(cls, "stage_fields", {}))
 
 
 def control_hz(options: dict[str, Any], task: str | None = None) -> float:
