@@ -68,6 +68,38 @@ from recat_rl.nn.normalizer import MODES, ActionNormalizer
 from recat_rl.ops._checks import segment_ids
 
 
+def episode_targets(
+    batch: TensorDictBase, action_dim: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The checked loss inputs of a ``[B, T]`` batch of episodes: ``actions [B, T, action_dim]``,
+    ``is_init [B, T]`` and the valid-step mask (``("collector", "mask")``, else ``"mask"``,
+    else ``None``). Another batch shape or action width is a ``ValueError`` naming both.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> batch = TensorDict({"action": torch.zeros(2, 3, 4),
+        ...                     "is_init": torch.zeros(2, 3, 1, dtype=torch.bool)}, [2, 3])
+        >>> [None if t is None else tuple(t.shape) for t in episode_targets(batch, 4)]
+        [(2, 3, 4), (2, 3), None]
+        >>> episode_targets(batch, 8)
+        Traceback (most recent call last):
+        ...
+        ValueError: 'action': expected shape [2, 3, 8], got [2, 3, 4]
+    """
+    if batch.ndim != 2:
+        raise ValueError(
+            f"batch: expected a [B, T] tensordict of episodes, got shape {list(batch.shape)}"
+        )
+    B, T = batch.shape
+    actions = batch.get(keys.ACTION)
+    if actions.shape != (B, T, action_dim):
+        raise ValueError(
+            f"{keys.ACTION!r}: expected shape {[B, T, action_dim]}, got {list(actions.shape)}"
+        )
+    is_init = batch.get(keys.IS_INIT).reshape(B, T)
+    return actions, is_init, batch.get(("collector", "mask"), batch.get("mask", None))
+
+
 def chunk_targets(
     actions: torch.Tensor, is_init: torch.Tensor, horizon: int, valid: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -287,19 +319,8 @@ class ReCATPolicy(ChunkedPolicy):
         Needs the observation keys, ``"action" [B, T, d_a]`` and ``"is_init"``; an optional
         ``("collector", "mask")`` / ``"mask"`` marks valid steps.
         """
-        if batch.ndim != 2:
-            raise ValueError(
-                f"batch: expected a [B, T] tensordict of episodes, got shape {list(batch.shape)}"
-            )
+        actions, is_init, valid = episode_targets(batch, self.decoder.action_dim)
         B, T = batch.shape
-        actions = batch.get(keys.ACTION)
-        d = self.decoder.action_dim
-        if actions.shape != (B, T, d):
-            raise ValueError(
-                f"{keys.ACTION!r}: expected shape {[B, T, d]}, got {list(actions.shape)}"
-            )
-        is_init = batch.get(keys.IS_INIT).reshape(B, T)
-        valid = batch.get(("collector", "mask"), batch.get("mask", None))
         td = batch.select(
             *self.encoder.in_keys,
             keys.IS_INIT,

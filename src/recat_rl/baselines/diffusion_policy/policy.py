@@ -76,7 +76,7 @@ from recat_rl.baselines.diffusion_policy.resnet import ResNet18
 from recat_rl.baselines.history import ShortHistory
 from recat_rl.modules.action_queue import ChunkedActionQueue
 from recat_rl.modules.observations import camera_frames, proprio_frames
-from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, loss_steps
+from recat_rl.modules.policy import ChunkedPolicy, chunk_targets, episode_targets, loss_steps
 from recat_rl.nn.normalizer import MODES, ActionNormalizer
 
 
@@ -314,20 +314,9 @@ class DiffusionPolicy(ChunkedPolicy):
         Needs the encoder's keys, ``"action" [B, T, d_a]`` and ``"is_init"``; an optional
         ``("collector", "mask")`` / ``"mask"`` marks valid steps.
         """
-        if batch.ndim != 2:
-            raise ValueError(
-                f"batch: expected a [B, T] tensordict of episodes, got shape {list(batch.shape)}"
-            )
         self._check_normalization()
+        actions, is_init, valid = episode_targets(batch, self.decoder.action_dim)
         B, T = batch.shape
-        actions = batch.get(keys.ACTION)
-        d = self.decoder.action_dim
-        if actions.shape != (B, T, d):
-            raise ValueError(
-                f"{keys.ACTION!r}: expected shape {[B, T, d]}, got {list(actions.shape)}"
-            )
-        is_init = batch.get(keys.IS_INIT).reshape(B, T)
-        valid = batch.get(("collector", "mask"), batch.get("mask", None))
         chunks, pad = chunk_targets(actions, is_init, self.decoder.horizon, valid)
         steps = loss_steps(B, T, self.decoder_steps, valid, generator, actions.device)
         rows = torch.arange(B, device=actions.device).unsqueeze(-1)
