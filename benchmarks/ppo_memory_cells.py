@@ -1,94 +1,221 @@
-"""PPO on the cue-recall POMDP with every memory cell at matched parameter counts.
+"""Memory cells in TorchRL PPO on POPGym memory tasks: the cell is the only variable.
 
-Trains TorchRL's LSTM and GRU, each recat cell, and a memoryless MLP for the same frames and
-seeds (``examples/ppo_memory_cells.py``), then writes
-``benchmarks/results/ppo_memory_cells.json`` (cell, params, greedy return and frames/s per
-seed, their medians, and each cell's frames/s as a ratio to GRU's) and prints a table. The
-memoryless optimum is ``1 / num_cues``; memory reaches 1.
+Every (task, cell, seed) trains ``examples/ppo_memory_cells.py``'s agent (TorchRL ``Collector``,
+``GAE`` in recurrent mode, ``ClipPPOLoss``; 16 envs x 128-step rollouts, 4 epochs of 4
+minibatches, width 128, the memory shared by actor and critic) for ``--frames`` frames.
+Cells: TorchRL's ``GRUModule(128)`` and ``LSTMModule(128)``, recat cells ``MemoryCell(rule,
+128)`` with the library's defaults, ``mamba2_lm`` (the Mamba-2 mixer's own language-model
+layout, ``d_state=128, head_dim=64, expand=2``: the cell's defaults before they were sized for
+RL) and a memoryless MLP.
 
-frames/s is the median over ``--seeds`` repeats (at least 3) per cell. The repeats run
-round-robin (seed 0 of every cell, then seed 1, ...), so that a burst of load on a shared
-machine hits every cell alike instead of one cell's runs.
+Per task and cell it reports the final return (mean return of the last 10% of training
+episodes) of each seed, their mean with a 95% t-interval over seeds, the frames/s (median over
+seeds) and its ratio to GRUModule's in the same run, the collection and update seconds; the
+learning curves go to ``ppo_memory_cells.png`` (mean over seeds of the episode return against
+frames, binned). Runs go round-robin over seeds (seed 0 of every cell, then seed 1 ...), two
+processes at a time by default (``--workers``), one thread each, so that load hits every cell
+alike. The JSON is rewritten after every run; a killed benchmark rerun with the same arguments
+skips the runs already in it.
 
-    python benchmarks/ppo_memory_cells.py                 # 3 seeds x 20k frames
-    python benchmarks/ppo_memory_cells.py --seeds 5 --frames 40000
+    python benchmarks/ppo_memory_cells.py                          # the committed result
+    python benchmarks/ppo_memory_cells.py --tasks CountRecallEasy --cells gru,mamba2 --seeds 3
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import dataclasses
+import math
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import torch
 
-from _common import write_results
+from _common import RESULTS, write_results
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from ppo_memory_cells import CELLS, train
+import ppo_memory_cells as ppo
+
+TASKS = ["CountRecallEasy", "RepeatFirstEasy", "RepeatPreviousEasy"]
+CELLS = ["gru", "lstm", "mamba2", "mamba3", "mlp"]
+LM_LAYOUT = dict(d_state=128, head_dim=64, expand=2)
+"""``mamba2_lm``: the Mamba-2 mixer's own defaults, given explicitly"""
+
+
+def run_one(task: str, cell: str, seed: int, frames: int) -> dict:
+    """One training run in a worker process (one thread)."""
+    torch.set_num_threads(1)
+    config = ppo.POPGYM
+    if cell == "mamba2_lm":
+        config = dataclasses.replace(config, cell_options=LM_LAYOUT)
+    r = ppo.train(cell.removesuffix("_lm"), frames, seed, task, config)
+    r["cell"] = cell
+    return r
+
+
+def t_interval(values: list[float]) -> list[float]:
+    """The 95% t-interval of the mean of ``values`` (a point for one value)."""
+    from scipy import stats
+
+    m = statistics.fmean(values)
+    if len(values) < 2:
+        return [m, m]
+    half = stats.t.ppf(0.975, len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
+    return [m - half, m + half]
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """One row per (task, cell): returns, interval, frames/s and the ratio to GRU's."""
+    rows, med = [], statistics.median
+    for task in dict.fromkeys(r["task"] for r in runs):
+        of_task = [r for r in runs if r["task"] == task]
+        gru = [r["frames_per_s"] for r in of_task if r["cell"] == "gru"]
+        for cell in dict.fromkeys(r["cell"] for r in of_task):
+            rs = sorted((r for r in of_task if r["cell"] == cell), key=lambda r: r["seed"])
+            finals = [r["final_return"] for r in rs]
+            fps = med(r["frames_per_s"] for r in rs)
+            rows.append(
+                dict(
+                    task=task,
+                    cell=cell,
+                    params=rs[0]["params"],
+                    seeds=[r["seed"] for r in rs],
+                    final_return=finals,
+                    final_return_mean=statistics.fmean(finals),
+                    final_return_interval=t_interval(finals),
+                    frames_per_s=[r["frames_per_s"] for r in rs],
+                    frames_per_s_median=fps,
+                    frames_per_s_vs_gru=fps / med(gru) if gru else None,
+                    collect_s_median=med(r["collect_s"] for r in rs),
+                    update_s_median=med(r["update_s"] for r in rs),
+                )
+            )
+    return rows
+
+
+def binned_curve(curve: list[list[float]], frames: int, bins: int = 40) -> list[float | None]:
+    """Mean episode return per frame bin (``None`` for a bin no episode ended in)."""
+    sums, counts = [0.0] * bins, [0] * bins
+    for at, ret in curve:
+        b = min(bins - 1, int(at * bins / frames))
+        sums[b] += ret
+        counts[b] += 1
+    return [s / c if c else None for s, c in zip(sums, counts, strict=True)]
+
+
+def plot(runs: list[dict], frames: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in runs))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
+    bins = 40
+    x = [(i + 0.5) * frames / bins for i in range(bins)]
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for cell in dict.fromkeys(r["cell"] for r in runs if r["task"] == task):
+            curves = [
+                binned_curve(r["curve"], frames, bins)
+                for r in runs
+                if r["task"] == task and r["cell"] == cell
+            ]
+            mean = []
+            for i in range(bins):
+                vals = [c[i] for c in curves if c[i] is not None]
+                mean.append(statistics.fmean(vals) if vals else math.nan)
+            ax.plot(x, mean, label=f"{cell} ({len(curves)} seeds)")
+        ax.set_title(task)
+        ax.set_xlabel("frames")
+        ax.set_ylabel("episode return")
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    tmp.replace(path)
+    plt.close(fig)
+
+
+def payload(args, runs: list[dict], started: float) -> dict:
+    return dict(
+        command="python benchmarks/ppo_memory_cells.py " + " ".join(sys.argv[1:]),
+        setting=dict(
+            dataclasses.asdict(ppo.POPGYM),
+            frames=args.frames,
+            final_return="mean return of the last 10% of training episodes",
+            returns="POPGym episode returns lie in [-1, 1]",
+        ),
+        tasks=args.tasks,
+        cells=args.cells,
+        seeds=args.seeds,
+        wall_s=time.perf_counter() - started,
+        summary=summarize(runs),
+        runs=runs,
+    )
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=20_000)
+    p.add_argument("--tasks", type=lambda s: s.split(","), default=TASKS)
+    p.add_argument("--cells", type=lambda s: s.split(","), default=CELLS)
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--cells", default=",".join(CELLS))
+    p.add_argument("--frames", type=int, default=200_000)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--name", default="ppo_memory_cells", help="results file stem")
     args = p.parse_args()
     if args.seeds < 3:
-        p.error(f"--seeds: frames/s is a median of at least 3 repeats, got {args.seeds}")
-    torch.set_num_threads(1)
-    cells = args.cells.split(",")
-    runs = {cell: [] for cell in cells}
-    for seed in range(args.seeds):  # round-robin: load bursts hit every cell alike
-        for cell in cells:
-            r = train(cell, args.frames, seed)
-            runs[cell].append(r)
-            print(f"seed {seed} {cell:<16}{r['frames_per_s']:>8.0f} frames/s", flush=True)
-        path = write_results("ppo_memory_cells", results(args, runs, seed + 1))
+        p.error(f"--seeds: intervals and medians need at least 3 seeds, got {args.seeds}")
+    if "gru" not in args.cells:
+        p.error("--cells: the GRUModule baseline 'gru' must run in the same benchmark")
+    path = RESULTS / f"{args.name}.json"
+    runs = []
+    if path.exists():  # resume: keep the finished runs of the same setting
+        import json
+
+        old = json.loads(path.read_text())
+        if old.get("setting", {}).get("frames") == args.frames:
+            runs = [r for r in old["runs"] if r["task"] in args.tasks and r["cell"] in args.cells]
+    done = {(r["task"], r["cell"], r["seed"]) for r in runs}
+    todo = [
+        (task, cell, seed)
+        for seed in range(args.seeds)  # round-robin: load bursts hit every cell alike
+        for task in args.tasks
+        for cell in args.cells
+        if (task, cell, seed) not in done
+    ]
+    print(f"{len(done)} runs already in {path.name}, {len(todo)} to go", flush=True)
+    started = time.perf_counter()
+    with concurrent.futures.ProcessPoolExecutor(args.workers) as pool:
+        futures = {pool.submit(run_one, *job, args.frames): job for job in todo}
+        for i, fut in enumerate(concurrent.futures.as_completed(futures), 1):
+            r = fut.result()
+            runs.append(r)
+            print(
+                f"[{i}/{len(todo)}] {r['task']:<20}{r['cell']:<17}seed {r['seed']}  "
+                f"return {r['final_return']:+.3f}  {r['frames_per_s']:6.0f} frames/s",
+                flush=True,
+            )
+            write_results(args.name, payload(args, runs, started))
+    data = payload(args, runs, started)
+    write_results(args.name, data)
+    plot(runs, args.frames, RESULTS / f"{args.name}.png")
     print(
-        f"{'cell':<16}{'params':>8}{'greedy return (median)':>24}{'per seed':>20}"
+        f"\n{'task':<20}{'cell':<17}{'params':>8}{'final return (95% CI)':>28}"
         f"{'frames/s':>10}{'vs GRU':>8}"
     )
-    for row in results(args, runs, args.seeds)["summary"]:
-        per_seed = " ".join(f"{g:.2f}" for g in row["greedy_return"])
+    for row in data["summary"]:
+        lo, hi = row["final_return_interval"]
         vs = row["frames_per_s_vs_gru"]
         print(
-            f"{row['cell']:<16}{row['params']:>8,}{row['greedy_return_median']:>24.2f}"
-            f"{per_seed:>20}{row['frames_per_s_median']:>10.0f}"
-            + (f"{vs:>8.2f}" if vs is not None else "")
+            f"{row['task']:<20}{row['cell']:<17}{row['params']:>8,}"
+            f"{row['final_return_mean']:>+10.3f} [{lo:+.3f}, {hi:+.3f}]"
+            f"{row['frames_per_s_median']:>10.0f}{vs:>8.2f}"
         )
-    print(f"wrote {path}")
-
-
-def results(args, runs: dict[str, list[dict]], repeats_done: int) -> dict:
-    """The JSON payload after ``repeats_done`` round-robin repeats (written after each one, so
-    that an interrupted run keeps its finished repeats)."""
-    med = statistics.median
-    gru = med(r["frames_per_s"] for r in runs["gru"]) if runs.get("gru") else None
-    summary = []
-    for cell, rs in runs.items():
-        fps = med(r["frames_per_s"] for r in rs)
-        summary.append(
-            dict(
-                cell=cell,
-                params=rs[0]["params"],
-                greedy_return_median=med(r["greedy_return"] for r in rs),
-                greedy_return=[r["greedy_return"] for r in rs],
-                frames_per_s=[r["frames_per_s"] for r in rs],
-                frames_per_s_median=fps,
-                frames_per_s_vs_gru=None if gru is None else fps / gru,
-            )
-        )
-    return {
-        "task": "CueRecallEnv(num_cues=2, length 6-10)",
-        "memoryless_optimum": 0.5,
-        "frames": args.frames,
-        "seeds": args.seeds,
-        "repeats_done": repeats_done,
-        "summary": summary,
-        "runs": [r for rs in runs.values() for r in rs],
-    }
+    print(f"wrote {path} and {path.with_suffix('.png').name}")
 
 
 if __name__ == "__main__":

@@ -1,21 +1,34 @@
-"""PPO with a swappable memory cell on the cue-recall POMDP, in one readable file.
+"""PPO with a swappable memory cell on a memory task, in one readable file.
 
-The agent sees a cue at the first step of an episode and must name it when queried at the last
-step; a memoryless agent can only guess (return ``1 / num_cues``), an agent with memory can
-score 1. The memory is one argument: ``--cell lstm|gru|mamba2|mamba3|gated_deltanet|
-gated_deltanet2|attention`` (or ``mlp`` for none). Cells are built at the parameter count of
-TorchRL's LSTM of width ``--width`` so that they compare fairly.
+Tasks (``--task``):
+
+- ``cue_recall``: a cue at the first step, named at the last (6-10 steps); a memoryless agent
+  can only guess (return ``1 / num_cues``), memory scores 1.
+- any POPGym task through gymnasium (``pip install popgym``), e.g. ``CountRecallEasy`` (count the
+  cards of each colour, answer the count of the queried one), ``RepeatPreviousEasy`` (name the
+  card dealt four steps ago), ``AutoencodeEasy`` (watch a sequence of cards, then play it back
+  in reverse). Returns lie in [-1, 1].
+
+The memory is one argument: ``--cell lstm|gru|<rule>`` (``mamba2``, ``mamba3``,
+``gated_deltanet``, ``gated_deltanet2``, ``attention``), or ``mlp`` for none. ``--layout
+default`` builds TorchRL's ``GRUModule(width)`` / ``LSTMModule(width)`` and
+``make_memory_cell(rule, width)`` with the library's defaults (what a user swapping cells gets);
+``--layout matched`` builds every cell at the parameter count of TorchRL's LSTM of that width.
 
     python examples/ppo_memory_cells.py --cell mamba2 --frames 60000
+    python examples/ppo_memory_cells.py --task CountRecallEasy --cell gru --frames 400000
 
-TorchRL pieces used: ``SerialEnv`` + ``InitTracker`` + the cell's primer, ``Collector``,
-``ProbabilisticActor``, ``ValueOperator``, ``GAE`` and ``ClipPPOLoss``; the loss runs in
-TorchRL's recurrent mode, so each cell replays whole [envs, time] batches with one scan.
+TorchRL pieces used: ``SerialEnv`` / ``GymWrapper`` + ``InitTracker`` + the cell's primer,
+``Collector``, ``ProbabilisticActor``, ``ValueOperator``, ``GAE`` and ``ClipPPOLoss``. The
+memory is shared by actor and critic; the loss runs in TorchRL's recurrent mode, so each cell
+replays whole ``[envs, time]`` rows with one scan (without the ``("next", state)`` grids, which
+no part of PPO reads).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import time
 
@@ -35,38 +48,88 @@ from torchrl.objectives.value import GAE
 
 from recat_rl.envs.cue_recall import CueRecallEnv
 from recat_rl.modules import make_memory_cell
+from recat_rl.modules.recurrent import without_next_state
 from recat_rl.nn import MIXERS, count_parameters, mixer_class
 
 CELLS = list(dict.fromkeys(["mlp", "lstm", "gru", *MIXERS]))
 """the ``--cell`` choices: no memory, TorchRL's LSTMModule and GRUModule, every update rule"""
 
 
-def build_cell(kind: str, width: int):
-    """The memory cell, at the parameter count of TorchRL's LSTM of this width."""
-    budget = count_parameters(make_memory_cell("lstm", width))
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """The agent and the PPO loop; the defaults are the cue-recall example's."""
+
+    width: int = 32
+    layout: str = "matched"
+    num_envs: int = 16
+    steps_per_batch: int = 40
+    epochs: int = 4
+    minibatches: int = 4
+    lr: float = 3e-3
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    entropy_coeff: float = 0.01
+    cell_options: dict = dataclasses.field(default_factory=dict)
+    """options of a recat cell over its defaults (e.g. ``dict(d_state=64)``)"""
+
+
+POPGYM = PPOConfig(width=128, layout="default", steps_per_batch=128, lr=2e-3)
+"""the POPGym setting: 16 envs x 128-step rollouts, 4 epochs of 4 minibatches, width 128"""
+
+
+def build_cell(kind: str, width: int, layout: str = "matched", **options):
+    """The memory cell reading ``"embed"`` and writing ``"features"``: with the library's
+    defaults (``layout="default"``) or at the parameter count of TorchRL's LSTM of this width
+    (``"matched"``); ``options`` go to a recat cell."""
+    if layout not in ("default", "matched"):
+        raise ValueError(f"layout: expected 'default' or 'matched', got {layout!r}")
     keys = dict(in_key="embed", out_key="features", state_key_prefix=("memory",))
     if kind == "mlp":
         return TensorDictModule(torch.nn.Linear(width, width), ["embed"], ["features"])
-    if kind == "lstm":
-        return make_memory_cell("lstm", width, **keys)
+    if options and kind in ("lstm", "gru"):
+        raise ValueError(f"options: {sorted(options)} are for a recat cell, not {kind!r}")
+    if layout == "default" or kind == "lstm":
+        return make_memory_cell(kind, width, **options, **keys)
+    budget = count_parameters(make_memory_cell("lstm", width))
     if kind == "gru":  # GRU has 3 gates to LSTM's 4: widen its hidden state to match
         hidden = min(
             range(width, 4 * width), key=lambda h: abs(3 * (width * h + h * h + 2 * h) - budget)
         )
         return make_memory_cell("gru", width, hidden_size=hidden, **keys)
     # the rule's example layout at this width; its width option is matched to the budget
-    options = mixer_class(kind).example_options_at(width)
+    options = {**mixer_class(kind).example_options_at(width), **options}
     return make_memory_cell(kind, width, param_budget=budget, **options, **keys)
 
 
-def build_agent(kind: str, width: int, num_cues: int):
-    obs_dim = num_cues + 1
-    embed = TensorDictModule(torch.nn.Linear(obs_dim, width), ["observation"], ["embed"])
-    cell = build_cell(kind, width)
+class FlatFloat(torch.nn.Module):
+    """Flattens the observation's ``event_dims`` trailing dims and casts it to float (POPGym's
+    one-hot card observations arrive as int64 ``[..., cards, colours]``)."""
+
+    def __init__(self, event_dims: int) -> None:
+        super().__init__()
+        self.event_dims = event_dims
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs.flatten(obs.ndim - self.event_dims).float()
+
+
+def build_agent(kind: str, obs_shape: torch.Size, num_actions: int, config: PPOConfig):
+    """Actor and critic sharing one memory cell; returns ``(actor, critic, cell)``."""
+    width = config.width
+    embed = TensorDictModule(
+        torch.nn.Sequential(
+            FlatFloat(len(obs_shape)), torch.nn.Linear(obs_shape.numel(), width), torch.nn.Tanh()
+        ),
+        ["observation"],
+        ["embed"],
+    )
+    cell = build_cell(kind, width, config.layout, **config.cell_options)
     feat_dim = cell.gru.hidden_size if kind == "gru" else width
+    if kind == "lstm":
+        feat_dim = cell.lstm.hidden_size
     body = TensorDictSequential(embed, cell)
     logits = TensorDictModule(
-        torch.nn.Sequential(torch.nn.Tanh(), torch.nn.Linear(feat_dim, num_cues)),
+        torch.nn.Sequential(torch.nn.Tanh(), torch.nn.Linear(feat_dim, num_actions)),
         ["features"],
         ["logits"],
     )
@@ -83,21 +146,44 @@ def build_agent(kind: str, width: int, num_cues: int):
     return actor, critic, cell
 
 
-def make_env(cell, num_envs: int, num_cues: int, seed: int):
-    factories = [
-        functools.partial(CueRecallEnv, num_cues, 6, 10, seed=seed * 1000 + i)
-        for i in range(num_envs)
-    ]
+def make_base_env(task: str, num_envs: int, seed: int, num_cues: int = 2):
+    """``num_envs`` copies of the task as one batched TorchRL env."""
+    if task == "cue_recall":
+        factories = [
+            functools.partial(CueRecallEnv, num_cues, 6, 10, seed=seed * 1000 + i)
+            for i in range(num_envs)
+        ]
+        return SerialEnv(num_envs, factories)
+    import gymnasium as gym
+    import popgym  # noqa: F401  (registers the popgym-*-v0 ids)
+    from torchrl.envs import GymWrapper
+
+    name = f"popgym-{task}-v0"
+    if name not in gym.registry:
+        known = sorted(k[len("popgym-") : -3] for k in gym.registry if k.startswith("popgym-"))
+        raise ValueError(f"task: expected 'cue_recall' or a POPGym task {known}, got {task!r}")
+    # one process, torchrl resets the done rows itself (gymnasium's autoreset disabled)
+    vec = gym.vector.SyncVectorEnv(
+        [lambda: gym.make(name) for _ in range(num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+    )
+    env = GymWrapper(vec)
+    env.set_seed(seed)
+    return env
+
+
+def make_env(task: str, cell, num_envs: int, seed: int, num_cues: int = 2):
+    """The batched env with ``InitTracker`` and the cell's primer."""
     transforms = [InitTracker()]
     if hasattr(cell, "make_tensordict_primer"):
         transforms.append(cell.make_tensordict_primer())
-    return TransformedEnv(SerialEnv(num_envs, factories), Compose(*transforms))
+    return TransformedEnv(make_base_env(task, num_envs, seed, num_cues), Compose(*transforms))
 
 
 @torch.no_grad()
-def evaluate(actor, cell, num_cues: int, episodes: int, seed: int) -> float:
-    """Mean return of the greedy policy over ``episodes`` fresh episodes."""
-    env = make_env(cell, episodes, num_cues, seed=10_000 + seed)
+def evaluate_cue_recall(actor, cell, num_cues: int, episodes: int, seed: int) -> float:
+    """Mean return of the greedy policy over ``episodes`` fresh cue-recall episodes."""
+    env = make_env("cue_recall", cell, episodes, seed=10_000 + seed, num_cues=num_cues)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(12, actor, break_when_any_done=False)
     env.close()
@@ -105,75 +191,122 @@ def evaluate(actor, cell, num_cues: int, episodes: int, seed: int) -> float:
     return float((rollout["next", "reward"].squeeze(-1) * first_done).sum() / episodes)
 
 
+class EpisodeReturns:
+    """Sums each env's rewards across batches and records every finished episode's return."""
+
+    def __init__(self, num_envs: int) -> None:
+        self.running = torch.zeros(num_envs)
+        self.finished: list[tuple[int, float]] = []  # (frames seen at the end, return)
+
+    def add(self, batch, frames_before: int) -> None:
+        reward = batch["next", "reward"].reshape(batch.shape[0], -1)
+        done = batch["next", "done"].reshape(batch.shape[0], -1)
+        for t in range(reward.shape[1]):
+            self.running += reward[:, t]
+            for env in done[:, t].nonzero().flatten().tolist():
+                self.finished.append(
+                    (frames_before + (t + 1) * batch.shape[0], float(self.running[env]))
+                )
+                self.running[env] = 0.0
+
+    def last_fraction(self, fraction: float = 0.1) -> float:
+        """Mean return of the last ``fraction`` of finished episodes (at least one)."""
+        if not self.finished:
+            return float("nan")
+        n = max(1, round(fraction * len(self.finished)))
+        return sum(r for _, r in self.finished[-n:]) / n
+
+
 def train(
     cell: str = "mamba2",
     frames: int = 60_000,
     seed: int = 0,
-    width: int = 32,
+    task: str = "cue_recall",
+    config: PPOConfig = PPOConfig(),
     num_cues: int = 2,
-    num_envs: int = 16,
-    steps_per_batch: int = 40,
-    epochs: int = 4,
-    minibatches: int = 4,
-    lr: float = 3e-3,
     log_every: int = 0,
 ) -> dict:
-    """Train one agent; return its parameter count, greedy return, frames/s and learning curve."""
+    """Train one agent. Returns its memory's parameter count, the mean return of the last 10%
+    of training episodes, the greedy return (cue recall), frames/s with the collection and
+    update seconds, and the learning curve ``[(frames, episode return), ...]``."""
     torch.manual_seed(seed)
-    actor, critic, memory = build_agent(cell, width, num_cues)
-    env = make_env(memory, num_envs, num_cues, seed)
+    probe = make_base_env(task, 1, seed, num_cues)
+    obs_shape = probe.observation_spec["observation"].shape[1:]
+    num_actions = probe.action_spec.shape[-1]
+    if not probe.is_closed:
+        probe.close()
+    actor, critic, memory = build_agent(cell, obs_shape, num_actions, config)
+    env = make_env(task, memory, config.num_envs, seed, num_cues)
     collector = Collector(
-        env, actor, frames_per_batch=num_envs * steps_per_batch, total_frames=frames
+        env, actor, frames_per_batch=config.num_envs * config.steps_per_batch, total_frames=frames
     )
     # shifted=True: values of t and t+1 in one recurrent pass over the root observations
-    advantage = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=True, shifted=True)
-    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01)
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=lr)
-    curve, start, seen = [], time.perf_counter(), 0
+    advantage = GAE(
+        gamma=config.gamma,
+        lmbda=config.lmbda,
+        value_network=critic,
+        average_gae=True,
+        shifted=True,
+    )
+    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=config.entropy_coeff)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=config.lr)
+    returns = EpisodeReturns(config.num_envs)
+    seen, update_s = 0, 0.0
+    start = time.perf_counter()
     for i, batch in enumerate(collector):  # batch: [num_envs, steps_per_batch]
+        t0 = time.perf_counter()
+        returns.add(batch, seen)
         seen += batch.numel()
-        done = batch["next", "done"].squeeze(-1)
-        curve.append(float(batch["next", "reward"].sum() / done.sum().clamp_min(1)))
-        with torch.no_grad(), set_recurrent_mode(True):
-            advantage(batch)
-        for _ in range(epochs):
-            for rows in torch.randperm(num_envs).chunk(minibatches):  # keep time intact
-                with set_recurrent_mode(True):
-                    loss = loss_fn(batch[rows])
-                total = loss["loss_objective"] + loss["loss_critic"] + loss["loss_entropy"]
-                optim.zero_grad()
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
-                optim.step()
+        with without_next_state(loss_fn), set_recurrent_mode(True):
+            with torch.no_grad():
+                advantage(batch)
+            for _ in range(config.epochs):
+                for rows in torch.randperm(config.num_envs).chunk(config.minibatches):
+                    loss = loss_fn(batch[rows])  # whole rows: time stays intact
+                    total = loss["loss_objective"] + loss["loss_critic"] + loss["loss_entropy"]
+                    optim.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
+                    optim.step()
         collector.update_policy_weights_()
+        update_s += time.perf_counter() - t0
         if log_every and i % log_every == 0:
-            print(f"{cell:>16} frames {seen:>7}  return/episode {curve[-1]:.2f}", flush=True)
+            print(f"{cell:>16} frames {seen:>8}  return {returns.last_fraction():+.3f}", flush=True)
     collector.shutdown()
     elapsed = time.perf_counter() - start
-    return dict(
+    result = dict(
         cell=cell,
+        task=task,
         params=count_parameters(memory),
         seed=seed,
         frames=seen,
         frames_per_s=seen / elapsed,
-        train_return_last=sum(curve[-5:]) / len(curve[-5:]),
-        greedy_return=evaluate(actor, memory, num_cues, episodes=200, seed=seed),
-        curve=curve,
+        collect_s=elapsed - update_s,
+        update_s=update_s,
+        episodes=len(returns.finished),
+        final_return=returns.last_fraction(0.1),
+        curve=returns.finished,
     )
+    if task == "cue_recall":
+        result["greedy_return"] = evaluate_cue_recall(actor, memory, num_cues, 200, seed)
+    return result
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="cue_recall")
     p.add_argument("--cell", default="mamba2", choices=CELLS)
     p.add_argument("--frames", type=int, default=60_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-cues", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(1)
-    r = train(args.cell, args.frames, args.seed, num_cues=args.num_cues, log_every=10)
+    config = PPOConfig() if args.task == "cue_recall" else POPGYM
+    r = train(args.cell, args.frames, args.seed, args.task, config, args.num_cues, log_every=10)
     print(
-        f"{r['cell']}: {r['params']:,} memory params, greedy return {r['greedy_return']:.2f} "
-        f"(memoryless optimum {1 / args.num_cues:.2f}), {r['frames_per_s']:.0f} frames/s"
+        f"{r['task']} {r['cell']}: {r['params']:,} memory params, return of the last 10% of "
+        f"episodes {r['final_return']:+.3f}, {r['frames_per_s']:.0f} frames/s "
+        f"(collect {r['collect_s']:.0f} s, update {r['update_s']:.0f} s)"
     )
 
 

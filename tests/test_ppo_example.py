@@ -26,3 +26,42 @@ def test_memory_solves_cue_recall_and_mlp_cannot(cell, solved):
     else:  # a memoryless policy cannot beat guessing (0.5) by more than sampling noise
         assert result["greedy_return"] <= 0.62
     assert result["frames"] == 5120 and result["frames_per_s"] > 0  # 8 batches of 16 x 40
+
+
+def test_popgym_task_trains_through_the_same_loop():
+    """A POPGym task through gymnasium and TorchRL's GymWrapper: two batches of 16 x 16 steps;
+    every finished CountRecallEasy episode (51 steps, reward +-1/51 per step) returns in
+    [-1, 1], and the cell's state reaches the env through its primer."""
+    import dataclasses
+
+    from ppo_memory_cells import POPGYM
+
+    config = dataclasses.replace(POPGYM, steps_per_batch=64, epochs=1)
+    r = train("mamba2", frames=2048, seed=0, task="CountRecallEasy", config=config)
+    assert r["frames"] == 2048 and r["episodes"] == 16 * (128 // 51)
+    assert all(-1.0 - 1e-5 <= ret <= 1.0 + 1e-5 for _, ret in r["curve"])
+    assert [at for at, _ in r["curve"]] == sorted(at for at, _ in r["curve"])
+
+
+def test_episode_returns_sum_across_batches():
+    import torch
+    from ppo_memory_cells import EpisodeReturns
+    from tensordict import TensorDict
+
+    def batch(rewards, dones):
+        r, d = torch.tensor(rewards, dtype=torch.float), torch.tensor(dones)
+        return TensorDict({"next": {"reward": r[..., None], "done": d[..., None]}}, r.shape)
+
+    er = EpisodeReturns(2)
+    er.add(batch([[1, 1, 1], [2, 2, 2]], [[False, False, False], [False, True, False]]), 0)
+    er.add(batch([[1, 1, 1], [2, 2, 2]], [[False, True, False], [False, False, False]]), 6)
+    # env 1 ends at its 2nd step (frames 4), env 0 at the 2nd step of batch 2 (6 + 4)
+    assert er.finished == [(4, 4.0), (10, 5.0)]
+    assert er.last_fraction(0.5) == 5.0
+
+
+def test_unknown_popgym_task_names_the_known_ones():
+    from ppo_memory_cells import make_base_env
+
+    with pytest.raises(ValueError, match="CountRecallEasy"):
+        make_base_env("CountRecalEasy", 2, 0)

@@ -258,3 +258,22 @@ def test_policy_primers_are_collected_once_with_torchrl():
 
     assert primed(policy.make_tensordict_primer()) == state  # memory, then the queue
     assert primed(get_primers_from_module(policy)) == state  # the policy's, not twice
+
+
+def test_without_next_state_reaches_the_networks_of_a_torchrl_loss():
+    """``ClipPPOLoss`` keeps actor and critic outside its submodules; the block must still
+    switch their shared cell off (else PPO pays for ``("next", state)`` grids it never reads)."""
+    from torchrl.modules import OneHotCategorical, ProbabilisticActor, ValueOperator
+    from torchrl.objectives import ClipPPOLoss
+
+    cell = EpisodeMean()
+    head = TensorDictModule(torch.nn.Linear(D, CUES), ["y"], ["logits"])
+    actor = ProbabilisticActor(
+        TensorDictSequential(cell, head), ["logits"], distribution_class=OneHotCategorical
+    )
+    critic = TensorDictSequential(cell, ValueOperator(torch.nn.Linear(D, 1), in_keys=["y"]))
+    loss_fn = ClipPPOLoss(actor, critic)
+    assert "actor_network" not in dict(loss_fn.named_children())  # why the search is needed
+    with without_next_state(loss_fn):
+        assert not cell.next_state
+    assert cell.next_state

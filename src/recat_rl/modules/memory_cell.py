@@ -49,8 +49,29 @@ from tensordict.utils import NestedKey
 
 from recat_rl import keys
 from recat_rl.modules.recurrent import RecurrentModule, Tensors
-from recat_rl.nn import build_mixer
+from recat_rl.nn import build_mixer, mixer_class
 from recat_rl.nn.mixers.base import Mixer
+
+
+def cell_defaults(rule: str, d_model: int) -> dict:
+    """The layout options a cell of ``rule`` at width ``d_model`` takes unless given: the
+    rule's :meth:`~recat_rl.nn.mixers.base.Mixer.example_options_at` (``{}`` for a rule that
+    declares none).
+
+    A cell's state is stored at every step of every collected batch and moved through GAE and
+    the replay buffer, so a drop-in for ``GRUModule(d_model)`` needs a small one: at width 128
+    the Mamba-2 mixer's own defaults (``d_state=128``, ``head_dim=64``, ``expand=2``, the
+    published language-model layout) hold 32,768 floats per env, 256 times the GRU's 128
+    (PPO frames/s of both layouts: ``benchmarks/ppo_memory_cells.py``).
+
+    Examples:
+        >>> cell_defaults("mamba2", 128)
+        {'d_state': 16, 'head_dim': 32, 'expand': 1}
+        >>> MemoryCell("mamba2", 128).mixer.state_shapes()["ssm"][0]  # 4 heads of 32 x 16
+        (4, 32, 16)
+    """
+    cls = mixer_class(rule)
+    return cls.example_options_at(d_model) if cls.example_options else {}
 
 
 class MemoryCell(RecurrentModule):
@@ -66,7 +87,8 @@ class MemoryCell(RecurrentModule):
             RecurrentModule`. Without ``next_state``, rows whose inner ``is_init`` steps store
             zeros (collector batches) also run as one scan with resets instead of one scan per
             piece length.
-        **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...).
+        **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...); those not
+            given take :func:`cell_defaults`, not the mixer's own (language-model) defaults.
     """
 
     def __init__(
@@ -89,7 +111,7 @@ class MemoryCell(RecurrentModule):
         else:
             if d_model is None:
                 raise ValueError(f"d_model: required to build the {rule!r} mixer")
-            mixer = build_mixer(rule, d_model, **options)
+            mixer = build_mixer(rule, d_model, **{**cell_defaults(rule, d_model), **options})
         prefix, shapes = tuple(state_key_prefix), mixer.state_shapes()
         super().__init__(
             {in_key: (mixer.d_model,)},

@@ -381,6 +381,22 @@ class RecurrentModule(TensorDictModuleBase):
         return outputs, nxt
 
 
+def _recurrent_modules(module: torch.nn.Module) -> list[RecurrentModule]:
+    """Every :class:`RecurrentModule` in ``module``'s tree, also under ``nn.Module``
+    attributes kept outside ``_modules`` (TorchRL losses hold their networks so), once each."""
+    found, seen, todo = [], set(), [module]
+    while todo:
+        m = todo.pop()
+        if id(m) in seen:
+            continue
+        seen.add(id(m))
+        if isinstance(m, RecurrentModule):
+            found.append(m)
+        todo.extend(m.children())
+        todo.extend(v for v in vars(m).values() if isinstance(v, torch.nn.Module))
+    return found
+
+
 @contextlib.contextmanager
 def without_next_state(module: torch.nn.Module) -> Iterator[None]:
     """Within the block, every :class:`RecurrentModule` in ``module`` skips its recurrent-mode
@@ -398,8 +414,12 @@ def without_next_state(module: torch.nn.Module) -> Iterator[None]:
         False
         >>> cell.next_state
         True
+
+    A TorchRL ``LossModule`` (``ClipPPOLoss``, ...) keeps its networks outside its submodules
+    (as plain attributes, with their parameters functionalised): they are searched too, so
+    ``without_next_state(loss_fn)`` reaches the cell of its actor and critic.
     """
-    cells = [m for m in module.modules() if isinstance(m, RecurrentModule)]
+    cells = _recurrent_modules(module)
     saved = [c.next_state for c in cells]
     for c in cells:
         c.next_state = False

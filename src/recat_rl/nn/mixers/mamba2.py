@@ -58,6 +58,7 @@ class Mamba2(Mixer):
     example_options: ClassVar[dict[int, dict[str, Any]]] = {
         32: dict(d_state=16, head_dim=8),
         64: dict(d_state=16, head_dim=16),
+        128: dict(d_state=16, head_dim=32, expand=1),
         256: dict(d_state=64, head_dim=64),
     }
 
