@@ -45,8 +45,9 @@ def test_popgym_task_trains_through_the_same_loop():
 
 def test_episode_returns_sum_across_batches():
     import torch
-    from ppo_memory_cells import EpisodeReturns
     from tensordict import TensorDict
+
+    from ppo_memory_cells import EpisodeReturns
 
     def batch(rewards, dones):
         r, d = torch.tensor(rewards, dtype=torch.float), torch.tensor(dones)
