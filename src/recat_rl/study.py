@@ -9,7 +9,11 @@
    paper trains one policy per task and configuration);
 3. evaluate it on ``episodes`` held-out starts (reset seeds ``EVAL_SEED + i``, see
    :data:`EVAL_SEED`; the demonstrations use seeds from ``seed`` on, far below) in the same
-   scene distribution as the demos; :func:`study_seeds` lists both;
+   scene distribution as the demos; :func:`study_seeds` lists both. A task given several
+   ``instructions`` (e.g. one, two and three scoops) has one policy per method trained on all
+   of them: demonstration ``i`` and evaluation rollout ``i`` get ``instructions[i % n]``, and
+   the tables add its stage-wise table per instruction
+   (:func:`~recat_rl.evaluation.report.instruction_table`);
 4. write ``<out>/table.md`` (the paper's stage-wise table, the summary table with Wilson
    intervals, parameters, peak memory, latency and SPARC) and ``<out>/table.json``; then
    ``comparison.png`` and ``side_by_side_<task>.mp4`` next to them, linked from ``table.md``
@@ -39,6 +43,8 @@ Examples:
     5.0
     >>> cfg.policy_config("short_history").memory.history_stride
     3
+    >>> INSTRUCTION_PROFILES["full"].episode_instructions("timer")[0]
+    'put the pot on the stove, wait two seconds, then put the pepper in the pot'
 """
 
 from __future__ import annotations
@@ -55,15 +61,17 @@ import torch
 
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.data.episodes import read_manifest
-from recat_rl.envs.count import SHORT_INSTRUCTION
+from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
+from recat_rl.envs.timer import TimerEnv
 from recat_rl.evaluation.evaluate import evaluate
 from recat_rl.evaluation.report import (
     combine_tasks,
+    instruction_table,
     markdown_table,
     summary_table,
     write_study_media,
 )
-from recat_rl.files import write_json_atomic
+from recat_rl.files import write_json_atomic, write_text_atomic
 from recat_rl.modules.configuration import DecoderConfig, EncoderConfig, PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.config import TrainConfig
@@ -94,10 +102,11 @@ class StudyConfig:
     """with layout_seed: per-seed jitter (m) of every object but the memory cue and of the arm start"""
     control_hz: float = 5.0
     """control rate of collection and evaluation (Hz, a divisor of 240)"""
-    instructions: dict[str, str] = dataclasses.field(
-        default_factory=lambda: {"count": SHORT_INSTRUCTION}
+    instructions: dict[str, tuple[str, ...]] = dataclasses.field(
+        default_factory=lambda: {"count": (SHORT_INSTRUCTION,)}
     )
-    """instruction per task (a task not named gets its default)"""
+    """instructions per task (a task not named gets its default; several: demonstration and
+    evaluation rollout i get instructions[i % n], one policy learns them all)"""
     preset: str = "tiny"
     """policy size: tiny (CPU), small or paper"""
     image_size: int = 32
@@ -146,9 +155,15 @@ class StudyConfig:
         if self.layout_seed is not None:
             options["layout_seed"] = self.layout_seed
             options["layout_jitter"] = self.layout_jitter
-        if task in self.instructions:
-            options["instruction"] = self.instructions[task]
+        if len(self.instructions.get(task, ())) == 1:
+            options["instruction"] = self.instructions[task][0]
         return options
+
+    def episode_instructions(self, task: str) -> tuple[str, ...]:
+        """The instructions ``task``'s episodes cycle through (``()``: one for all, in
+        :meth:`env_options`)."""
+        items = tuple(self.instructions.get(task, ()))
+        return items if len(items) > 1 else ()
 
 
 def study_seeds(cfg: StudyConfig, task: str) -> dict[str, list[int]]:
@@ -173,6 +188,7 @@ def collect_demos(cfg: StudyConfig, task: str) -> Path:
             seed=cfg.seed,
             image_size=cfg.image_size,
             instruction=options.get("instruction"),
+            instructions=cfg.episode_instructions(task),
             layout_seed=cfg.layout_seed,
             layout_jitter=options.get("layout_jitter", 0.0),
             control_hz=cfg.control_hz,
@@ -234,6 +250,7 @@ def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, 
         if aggregated["tasks"].get(task, {}).get("episodes") == cfg.episodes:
             return aggregated  # evaluated earlier with the same protocol
     policy = load_policy(run).to("cuda" if torch.cuda.is_available() else "cpu")
+    cycle = cfg.episode_instructions(task)
     return evaluate(
         policy,
         task,
@@ -245,6 +262,7 @@ def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, 
         name=method,
         env_options=cfg.env_options(task),
         max_steps=cfg.max_steps,
+        instructions={task: cycle} if cycle else None,
     )
 
 
@@ -279,13 +297,24 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
             per_method[method].append(_evaluate(cfg, task, run, method))
             times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
     aggregated = {m: combine_tasks(blocks) for m, blocks in per_method.items()}
+    per_instruction = instruction_table(aggregated)
     table = markdown_table(aggregated) + "\n\n" + summary_table(aggregated) + "\n"
+    if per_instruction:
+        table += "\n## Per instruction\n\n" + per_instruction + "\n"
     (out / "table.md").write_text(table)
     times["total_s"] = time.perf_counter() - start  # the stages, the tables and the rest
     result = {
         "config": dataclasses.asdict(cfg),
         "success": {
             m: {t: b["success_rate"] for t, b in a["tasks"].items()} for m, a in aggregated.items()
+        },
+        "success_by_instruction": {
+            m: {
+                t: {i: r["success_rate"] for i, r in b["instructions"].items()}
+                for t, b in a["tasks"].items()
+                if "instructions" in b
+            }
+            for m, a in aggregated.items()
         },
         "seeds": {task: study_seeds(cfg, task) for task in cfg.tasks},
         "wall_time": times,
@@ -342,9 +371,45 @@ PROFILES: dict[str, StudyConfig] = {
 }
 
 
-def bench(argv: list[str] | None = None) -> int:
-    """``recat-rl bench table [--quick]``: the study of a profile (``full`` unless ``--quick``),
-    any field overridable, recorded to ``benchmarks/results/table.json`` and ``table.md``."""
+COUNT_TIMES = (1, 2, 3)
+"""the counts that the ``instructions`` study names: scoop once, twice, three times"""
+WAIT_SECONDS = (2, 3, 4)
+"""the waits (s) that the ``instructions`` study names"""
+
+
+def _instruction_profile(base: StudyConfig, out: str, flower: bool, **changes) -> StudyConfig:
+    """``base`` on count and timer, each with the instructions that set its quantity."""
+    instructions = {
+        "count": tuple(CountEnv.make_instruction(n, flower=flower) for n in COUNT_TIMES),
+        "timer": tuple(TimerEnv.make_instruction(t) for t in WAIT_SECONDS),
+    }
+    return dataclasses.replace(
+        base,
+        out=out,
+        tasks=("count", "timer"),
+        methods=("recat", "no_memory", "short_history"),
+        instructions=instructions,
+        **changes,
+    )
+
+
+INSTRUCTION_PROFILES: dict[str, StudyConfig] = {
+    # 2 CPU cores: the quick table's recipe and scenes, no flower; 20 demos and 20 rollouts
+    # per instruction.
+    "quick": _instruction_profile(
+        PROFILES["quick"], "runs/instructions_quick", False, demos=60, episodes=60
+    ),
+    # One GPU: the full table's recipe, fully random scenes; 30 demos and 20 rollouts per
+    # instruction.
+    "full": _instruction_profile(
+        PROFILES["full"], "runs/instructions_full", True, demos=90, episodes=60
+    ),
+}
+
+
+def _bench(argv: list[str] | None, name: str, profiles: dict[str, StudyConfig], doc: str) -> int:
+    """The study of ``profiles["full"]`` (``profiles["quick"]`` with ``--quick``), any field
+    overridable, recorded to ``benchmarks/results/<name>.json`` and ``<name>.md``."""
     import tyro  # the CLI parser is only needed here
 
     argv = list(argv or [])
@@ -352,14 +417,30 @@ def bench(argv: list[str] | None = None) -> int:
     argv = [a for a in argv if a != "--quick"]
     cfg = tyro.cli(
         StudyConfig,
-        default=PROFILES[profile],
+        default=profiles[profile],
         args=argv,
-        prog="recat-rl bench table [--quick]",
-        description=bench.__doc__,
+        prog=f"recat-rl bench {name} [--quick]",
+        description=doc,
     )
     result = run_study(cfg)
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / "table.json", {"profile": profile, **result})
-    (path / "table.md").write_text((Path(cfg.out) / "table.md").read_text())
+    write_json_atomic(path / f"{name}.json", {"profile": profile, **result})
+    write_text_atomic(path / f"{name}.md", (Path(cfg.out) / "table.md").read_text())
     return 0
+
+
+def bench(argv: list[str] | None = None) -> int:
+    """``recat-rl bench table [--quick]``: the study of a profile (``full`` unless ``--quick``),
+    any field overridable, recorded to ``benchmarks/results/table.json`` and ``table.md``."""
+    return _bench(argv, "table", PROFILES, bench.__doc__)
+
+
+def bench_instructions(argv: list[str] | None = None) -> int:
+    """``recat-rl bench instructions [--quick]``: instructions that set the quantity. One policy
+    per method (recat, no_memory, short_history) learns count with "scoop once / twice / three
+    times" and one timer with waits of 2, 3 and 4 s; success and the stage table per
+    instruction and overall, with Wilson intervals (profile ``full`` unless ``--quick``, see
+    :data:`INSTRUCTION_PROFILES`), recorded to ``benchmarks/results/instructions.json`` and
+    ``instructions.md``."""
+    return _bench(argv, "instructions", INSTRUCTION_PROFILES, bench_instructions.__doc__)

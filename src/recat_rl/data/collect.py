@@ -6,7 +6,14 @@ attempt becomes the next episode (index 0, 1, ...; failures are skipped unless
 updated (layout and crash safety: :mod:`recat_rl.data.episodes`). Rerunning the same command
 on the same ``out`` resumes: finished episodes are kept, leftover partial folders are removed,
 and the attempts continue after the last recorded one, so no episode is lost or duplicated.
-A different task or env options for an existing ``out`` is an error.
+A different task, env options or instructions for an existing ``out`` is an error.
+
+``instructions`` (``--instructions A B C``) varies the instruction over the episodes: episode
+``i`` is reset with ``options={"instruction": instructions[i % n]}`` (the expert and the success
+check follow it), so the dataset holds the variants in turn; ``instruction`` is the one-item
+case (every episode, as the env's default instruction). Each episode's entry in the manifest
+(and its ``attempt.json``) records the instruction it was collected with, and its rows carry the
+text under ``"language_instruction"``, the key the policies read.
 
 Every option is checked (the env is built) before anything is written, so a refused command
 leaves ``out`` as it was. One ``collect`` at a time writes to a folder: a second one is refused
@@ -59,7 +66,8 @@ from recat_rl.data.episodes import (
     write_manifest,
 )
 from recat_rl.envs import base_task, make_env, make_expert
-from recat_rl.envs.registry import task_name
+from recat_rl.envs.registry import is_maniskill, task_name
+from recat_rl.keys import INSTRUCTION
 from recat_rl.logs import quiet_torchrl
 
 META = "attempt.json"
@@ -81,7 +89,9 @@ class CollectConfig:
     image_size: int = 64
     """camera resolution (square)"""
     instruction: str | None = None
-    """instruction (default: the task's default, e.g. two scoops)"""
+    """instruction of every episode (default: the task's default, e.g. two scoops)"""
+    instructions: tuple[str, ...] = ()
+    """several instructions: episode i gets instructions[i % n] (not with ``instruction``)"""
     render_images: bool = True
     """render the cameras (False: zero images, fast)"""
     layout_seed: int | None = None
@@ -121,10 +131,24 @@ def _env_options(config: CollectConfig) -> dict:
     return options
 
 
-def run_expert_episode(env, seed: int) -> TensorDictBase:
-    """One expert rollout ``[T]`` (TED layout) on a single env from ``make_env``."""
+def _check_instructions(config: CollectConfig) -> tuple[str, ...]:
+    """``config.instructions`` as a tuple of non-empty strings (``()``: the env's instruction)."""
+    items = config.instructions
+    if isinstance(items, str) or not all(isinstance(i, str) and i.strip() for i in items):
+        raise ValueError(f"instructions: expected a tuple of non-empty strings, got {items!r}")
+    if items and config.instruction is not None:
+        raise ValueError(
+            "instruction: given together with instructions; use instructions alone (one "
+            "instruction is instructions=(text,), or instruction=text)"
+        )
+    return tuple(items)
+
+
+def run_expert_episode(env, seed: int, instruction: str | None = None) -> TensorDictBase:
+    """One expert rollout ``[T]`` (TED layout) on a single env from ``make_env``, with
+    ``instruction`` for this episode (``None``: the env's)."""
     env.set_seed(seed)
-    td = env.reset()
+    td = env.reset(options={"instruction": instruction}) if instruction else env.reset()
     task = base_task(env)
     policy = ExpertPolicy(make_expert(task, seed=seed))
     return env.rollout(
@@ -155,8 +179,9 @@ def _adopt_orphans(root: Path, manifest: dict) -> None:
 
 
 def _rerecord(root: Path, env, entry: dict) -> None:
-    """Replace episode ``entry["index"]`` by a new run of its attempt (same seed)."""
-    td = run_expert_episode(env, entry["seed"])
+    """Replace episode ``entry["index"]`` by a new run of its attempt (same seed and
+    instruction)."""
+    td = run_expert_episode(env, entry["seed"], entry.get("instruction"))
     if td.shape[0] != entry["steps"]:
         raise ValueError(
             f"episode {entry['index']}: re-collected with {td.shape[0]} steps, the manifest "
@@ -178,14 +203,27 @@ def collect(config: CollectConfig, on_episode: Callable[[int], None] | None = No
     root = Path(config.out or f"demos/{task}")
     options = _env_options(config)
     header = {"task": task, "options": options, "seed": config.seed}
-    manifest = read_manifest(root)
-    if manifest is not None and {k: manifest.get(k) for k in header} != header:
+    instructions = _check_instructions(config)
+    if instructions and is_maniskill(task):
         raise ValueError(
-            f"out: {root} holds a dataset of {json.dumps({k: manifest.get(k) for k in header})}, "
+            f"instructions: {task} takes its instruction when built (use instruction); "
+            "instructions that change per episode need a Panda task"
+        )
+    if instructions:  # absent from the header of a dataset of one instruction (as before)
+        header["instructions"] = list(instructions)
+    manifest = read_manifest(root)
+    recorded = None if manifest is None else {k: manifest.get(k) for k in header}
+    if manifest is not None and "instructions" in manifest:
+        recorded["instructions"] = manifest["instructions"]
+    if recorded is not None and recorded != header:
+        raise ValueError(
+            f"out: {root} holds a dataset of {json.dumps(recorded)}, "
             f"not {json.dumps(header)}; use another folder"
         )
     env = make_env(task, **options)  # checks every env option before anything is written
     try:
+        for text in instructions:  # and every instruction (a ValueError naming it)
+            base_task(env).parse_instruction(text)
         root.mkdir(parents=True, exist_ok=True)
         try:
             with dataset_lock(root, COLLECT_LOCK).acquire(timeout=0):
@@ -228,7 +266,9 @@ def _collect(root: Path, config: CollectConfig, header: dict, env, on_episode) -
             attempt = manifest["next_attempt"]
             meta = {"index": len(manifest["episodes"]), "attempt": attempt}
             meta["seed"] = config.seed + attempt
-            td = run_expert_episode(env, meta["seed"])
+            cycle = header.get("instructions")
+            td = run_expert_episode(env, meta["seed"], cycle and cycle[meta["index"] % len(cycle)])
+            meta["instruction"] = str(td[0].get_non_tensor(INSTRUCTION))
             success = bool(td["next", "success"][-1].item())
             needed = td.bytes()
             if success or config.keep_failures:

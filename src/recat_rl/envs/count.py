@@ -84,7 +84,8 @@ class CountEnv(PandaTaskEnv):
         "plant_flower": bool,
     }
 
-    def make_instruction(self, count: int = 2, flower: bool = True) -> str:
+    @classmethod
+    def make_instruction(cls, count: int = 2, flower: bool = True) -> str:
         scoops = "scoop" if count == 1 else "scoops"
         return f"transfer {number_word(count)} {scoops} of soil into the pot, " + (
             "then put the scoop down and plant the flower" if flower else "then put the scoop down"

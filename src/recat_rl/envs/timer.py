@@ -69,7 +69,8 @@ class TimerEnv(PandaTaskEnv):
         self.tolerance = float(tolerance)
         super().__init__(*args, **kwargs)
 
-    def make_instruction(self, seconds: int = 3) -> str:
+    @classmethod
+    def make_instruction(cls, seconds: int = 3) -> str:
         return (
             f"put the pot on the stove, wait {number_word(seconds)} seconds, "
             "then put the pepper in the pot"

@@ -3,6 +3,7 @@
 - :func:`run_episodes` (:mod:`~recat_rl.evaluation.rollout`): N seeded rollouts of a TorchRL
   policy on a task -> :class:`EpisodeResult` per episode;
 - :func:`aggregate`, :func:`write_eval_info`, :func:`markdown_table`, :func:`summary_table`,
+  :func:`instruction_table` (per instruction, for tasks evaluated on several),
   :func:`verdict`, :func:`write_study_media` (:mod:`~recat_rl.evaluation.report`),
   :func:`plot_stages`, :func:`write_video`, :func:`annotate`, :func:`frame_caption`,
   :func:`side_by_side` (:mod:`~recat_rl.evaluation.media`): success with Wilson intervals, the
@@ -31,6 +32,7 @@ from recat_rl.evaluation.media import (
 from recat_rl.evaluation.metrics import joint_sparc, latency_stats, sparc, wilson_interval
 from recat_rl.evaluation.report import (
     aggregate,
+    instruction_table,
     markdown_table,
     summary_table,
     verdict,
@@ -48,6 +50,7 @@ __all__ = [
     "annotate",
     "evaluate",
     "frame_caption",
+    "instruction_table",
     "joint_sparc",
     "latency_stats",
     "markdown_table",

@@ -5,7 +5,9 @@ Layout of ``out_dir``:
 - ``eval_info.json``: per-episode list and aggregated block
   (schema: :mod:`recat_rl.evaluation.report`);
 - ``eval.md``: the stage-wise table (the paper's ``tab:steps``) and the summary table (success
-  with Wilson intervals, parameters, peak memory, latency / rate, SPARC);
+  with Wilson intervals, parameters, peak memory, latency / rate, SPARC); for a task evaluated
+  on several ``instructions``, its stage-wise table per instruction
+  (:func:`~recat_rl.evaluation.report.instruction_table`);
 - ``stages.png``: the stage-wise bar plot;
 - ``videos/<task>_episode<NNN>.mp4``: the first ``videos`` episodes of each task, at the
   control rate, from the render camera at ``video_size`` px (on ManiSkill: the side camera),
@@ -25,12 +27,18 @@ Examples:
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from recat_rl.evaluation.media import plot_stages, write_episode_video
-from recat_rl.evaluation.report import aggregate, markdown_table, summary_table, write_eval_info
+from recat_rl.evaluation.report import (
+    aggregate,
+    instruction_table,
+    markdown_table,
+    summary_table,
+    write_eval_info,
+)
 from recat_rl.evaluation.rollout import EpisodeResult, control_hz, run_episodes
 
 
@@ -48,16 +56,22 @@ def evaluate(
     env_options: dict[str, Any] | None = None,
     max_steps: int | None = None,
     serial: bool = False,
+    instructions: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on each task, write the artefacts (module docstring); return the
     aggregated block (as :func:`~recat_rl.evaluation.report.aggregate`).
 
-    ``name`` labels the method in the tables (default: the policy's class name); the other
-    arguments go to :func:`~recat_rl.evaluation.rollout.run_episodes` for every task.
+    ``name`` labels the method in the tables (default: the policy's class name);
+    ``instructions`` maps a task to the instructions its episodes cycle through (a task not
+    named: the env's instruction); the other arguments go to
+    :func:`~recat_rl.evaluation.rollout.run_episodes` for every task.
     """
     task_list = [tasks] if isinstance(tasks, str) else list(tasks)
     if not task_list or len(set(task_list)) != len(task_list):
         raise ValueError(f"tasks: expected one or more distinct task names, got {tasks!r}")
+    unknown = sorted(set(instructions or {}) - set(task_list))
+    if unknown:
+        raise ValueError(f"instructions: tasks {unknown} are not evaluated (tasks: {task_list})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results: list[EpisodeResult] = []
@@ -73,6 +87,7 @@ def evaluate(
             video_size=video_size,
             max_steps=max_steps,
             serial=serial,
+            instructions=(instructions or {}).get(task),
         )
         for r in runs:
             if r.frames is not None:
@@ -84,9 +99,11 @@ def evaluate(
     aggregated = aggregate(results, policy=policy)
     method = {name or type(policy).__name__: aggregated}
     write_eval_info(out / "eval_info.json", results, aggregated)
+    per_instruction = instruction_table(method)
     (out / "eval.md").write_text(
         "## Stage-wise outcomes\n\n"
         + markdown_table(method)
+        + (f"\n\n## Per instruction\n\n{per_instruction}" if per_instruction else "")
         + "\n\n## Summary\n\n"
         + summary_table(method)
         + "\n"

@@ -8,7 +8,10 @@ more tasks) into one block (the ``"aggregated"`` block of ``eval_info.json``):
   (``[low, high]`` Wilson interval), ``stages`` (``{column: {"label", "count", "rate"}}`` in
   the order of the paper's stage-wise table, see :mod:`recat_rl.evaluation.stages`),
   ``mean_length`` (steps), ``sparc`` (mean over the episodes where it is defined, or ``None``)
-  and ``latency`` (as ``latency`` below, over this task's steps);
+  and ``latency`` (as ``latency`` below, over this task's steps); when the task's episodes had
+  more than one instruction (``run_episodes(..., instructions=...)``), ``instructions``:
+  ``{instruction: the same block over that instruction's episodes}``, in order of first
+  appearance (the per-instruction stage tables of :func:`instruction_table`);
 - ``average``: ``success_rate`` (the mean of the tasks' success rates, the paper's "Avg."),
   ``tasks``, ``episodes``, ``successes``, ``pooled_success_rate`` and ``pooled_success_ci``
   (all episodes pooled: the paper's "8.3% (95% Wilson CI [3.6%, 18.1%])" for 5 of 60);
@@ -73,6 +76,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "aggregate",
     "combine_tasks",
+    "instruction_table",
     "markdown_table",
     "plot_stages",
     "summary_table",
@@ -106,6 +110,9 @@ def _latency(episodes: Sequence[EpisodeResult]) -> dict[str, float] | None:
 
 
 def _task_block(task: str, episodes: list[EpisodeResult], confidence: float) -> dict[str, Any]:
+    by_instruction: dict[str, list[EpisodeResult]] = {}
+    for e in episodes:
+        by_instruction.setdefault(e.instruction, []).append(e)
     n = len(episodes)
     k = sum(e.success for e in episodes)
     columns = stage_columns(task, [e.stages for e in episodes])
@@ -122,7 +129,11 @@ def _task_block(task: str, episodes: list[EpisodeResult], confidence: float) -> 
         "mean_length": float(np.mean([e.length for e in episodes])),
         "sparc": _sparc(episodes)[0],
         "latency": _latency(episodes),
-    }
+    } | (
+        {"instructions": {i: _task_block(task, e, confidence) for i, e in by_instruction.items()}}
+        if len(by_instruction) > 1
+        else {}
+    )
 
 
 def _average(tasks: Mapping[str, Mapping[str, Any]], confidence: float) -> dict[str, Any]:
@@ -295,6 +306,60 @@ def markdown_table(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str
     lines.append("")
     lines.append(f"Values: % of rollouts per task (rollouts: {rollouts}). Avg.: mean task success.")
     return "\n".join(lines)
+
+
+def instruction_table(aggregated_by_method: Mapping[str, Mapping[str, Any]]) -> str:
+    """The stage-wise table per instruction, for each task evaluated on several (``""`` if none).
+
+    One Markdown table per such task: a row per method and instruction, then the method's row
+    over all its instructions (``all``); the task's stage columns (as in
+    :func:`markdown_table`, their labels generic when the instructions set different counts or
+    durations, e.g. ``N scoops``) in % of that row's rollouts, then the rollouts and success
+    with its Wilson interval.
+
+    Examples:
+        >>> from recat_rl.evaluation.rollout import EpisodeResult
+        >>> def episode(i, n, scoops):
+        ...     return EpisodeResult("count", i, i, scoops == n, {"scoops": scoops,
+        ...         "tool_down": True, "flower_planted": False, "count_target": n,
+        ...         "plant_flower": False}, 50, True, False, -3.0, f"scoop {n}x", 400.0, "rss")
+        >>> agg = aggregate([episode(0, 1, 1), episode(1, 2, 1), episode(2, 1, 1)])
+        >>> list(agg["tasks"]["count"]["instructions"])
+        ['scoop 1x', 'scoop 2x']
+        >>> print(instruction_table({"recat": agg}))
+        ### count (plant)
+        <BLANKLINE>
+        | Method | Instruction | 0 scoops | fewer than N scoops | N scoops | more than N scoops | scoop put down | success | rollouts | success [95% CI] |
+        |---|---|---|---|---|---|---|---|---|---|
+        | recat | scoop 1x | 0 | -- | 100 | 0 | 100 | 100 | 2 | 100% [34.2, 100] |
+        | recat | scoop 2x | 0 | 100 | 0 | 0 | 100 | 0 | 1 | 0% [0, 79.3] |
+        | recat | all | 0 | 33.3 | 66.7 | 0 | 100 | 66.7 | 3 | 66.7% [20.8, 93.9] |
+    """
+    columns = task_columns(aggregated_by_method)
+    sections = []
+    for task, cols in columns.items():
+        blocks = {m: a["tasks"].get(task, {}) for m, a in aggregated_by_method.items()}
+        if not any("instructions" in b for b in blocks.values()):
+            continue
+        header = ["Method", "Instruction", *(label for _, label in cols)]
+        header += ["rollouts", "success [95% CI]"]
+        lines = [
+            f"### {TASK_LABELS.get(task, task)}",
+            "",
+            "| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header),
+        ]
+        for method, block in blocks.items():
+            rows = [*block.get("instructions", {}).items(), ("all", block)] if block else []
+            for instruction, row in rows:
+                cells = [method, instruction]
+                cells += [
+                    _pct(row["stages"][k]["rate"]) if k in row["stages"] else "--" for k, _ in cols
+                ]
+                cells += [str(row["episodes"]), _ci(row, "success_rate", "success_ci")]
+                lines.append("| " + " | ".join(cells) + " |")
+        sections.append("\n".join(lines))
+    return "\n\n".join(sections)
 
 
 def _ci(block: Mapping[str, Any], rate: str, ci: str) -> str:

@@ -5,7 +5,10 @@
 ``serial=True``; one plain env when ``W == 1``), with the policy's primers appended. Protocol:
 
 - Episode ``i`` starts from the reset seed ``seed + i`` (a randomized layout):
-  ``make_env(task).reset(seed=seed + i)`` reproduces its start. Each sub-env runs one episode
+  ``make_env(task).reset(seed=seed + i)`` reproduces its start. With ``instructions`` (several
+  variants of a Panda task, e.g. one, two and three scoops) episode ``i`` is reset with
+  ``options={"instruction": instructions[i % n]}``; every result records the instruction the
+  env gave the policy (its ``"language_instruction"`` after the reset). Each sub-env runs one episode
   at a time; when it ends (``"done"``), that sub-env alone is reset with the next episode's
   seed (``_reset`` mask + per-worker ``seed`` reset kwargs) while the others go on, and a
   sub-env with no episode left is no longer stepped (``_step`` mask).
@@ -56,6 +59,7 @@ import resource
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -183,6 +187,29 @@ def _check_int(name: str, value: Any, low: int) -> None:
         raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
 
 
+def _check_instructions(
+    instructions: Sequence[str] | None, task: str, env_options: dict[str, Any]
+) -> tuple[str, ...]:
+    """``instructions`` as a tuple (``()`` for ``None``) of non-empty strings (the env parses
+    them at reset); they need a Panda task and exclude ``env_options["instruction"]``."""
+    if instructions is None:
+        return ()
+    if isinstance(instructions, str) or not all(
+        isinstance(i, str) and i.strip() for i in instructions
+    ):
+        raise ValueError(
+            f"instructions: expected a sequence of non-empty strings, got {instructions!r}"
+        )
+    if is_maniskill(task) and instructions:
+        raise ValueError(
+            f"instructions: {task} takes its instruction when built (env_options "
+            "instruction); instructions that change per episode need a Panda task"
+        )
+    if instructions and "instruction" in env_options:
+        raise ValueError("instructions: given together with env_options['instruction']")
+    return tuple(instructions)
+
+
 def _env_options(
     env_options: dict[str, Any] | None,
     max_steps: int | None,
@@ -250,6 +277,7 @@ def run_episodes(
     video_size: int = 256,
     max_steps: int | None = None,
     serial: bool = False,
+    instructions: Sequence[str] | None = None,
 ) -> list[EpisodeResult]:
     """Roll ``policy`` out for ``episodes`` episodes of ``task``; results in episode order.
 
@@ -259,8 +287,8 @@ def run_episodes(
     ``env_options`` go to :func:`~recat_rl.envs.make_env` (``image_size``, ``render_images``,
     ``instruction``, ``control_hz`` ...); ``max_steps`` overrides the task's episode limit;
     ``video_size`` is the size (px) of the render camera of the ``record_video`` first episodes,
-    independent of the policy's ``image_size``. See the module docstring for the protocol and
-    how each field is measured.
+    independent of the policy's ``image_size``; ``instructions`` cycle over the episodes. See
+    the module docstring for the protocol and how each field is measured.
     """
     _check_int("episodes", episodes, 1)
     _check_int("num_envs", num_envs, 1)
@@ -271,6 +299,7 @@ def run_episodes(
     if not callable(policy):
         raise ValueError(f"policy: expected a TorchRL policy (callable), got {type(policy)}")
     name = task_name(task)
+    cycle = _check_instructions(instructions, name, env_options or {})
     options = _env_options(env_options, max_steps, record_video, video_size, name)
     fields, hz = stage_fields(name), control_hz(options, name)
     device = _device(policy)
@@ -290,7 +319,9 @@ def run_episodes(
             torch.manual_seed(seed)
             if callable(getattr(policy, "seed", None)):
                 policy.seed(seed)
-            return _roll(policy, env, name, episodes, width, seed, record_video, fields, hz, device)
+            return _roll(
+                policy, env, name, episodes, width, seed, record_video, fields, hz, device, cycle
+            )
     finally:
         if training is not None:
             policy.train(training)
@@ -298,7 +329,7 @@ def run_episodes(
 
 
 def _roll(
-    policy, env: EnvBase, task, episodes, width, seed, record_video, fields, hz, device
+    policy, env: EnvBase, task, episodes, width, seed, record_video, fields, hz, device, cycle
 ) -> list[EpisodeResult]:
     batched = width > 1
 
@@ -309,9 +340,12 @@ def _roll(
         return _Running(episode, seed + episode, episode < record_video)
 
     def reset_kwargs(run: _Running) -> dict[str, Any]:
+        options: dict[str, Any] = {}
         if run.record and not is_maniskill(task):  # the render camera (recat_rl.envs.recording)
-            return {"seed": run.seed, "options": {"record": True}}
-        return {"seed": run.seed}
+            options["record"] = True
+        if cycle:
+            options["instruction"] = cycle[run.episode % len(cycle)]
+        return {"seed": run.seed, "options": options} if options else {"seed": run.seed}
 
     running: list[_Running | None] = [start(e) for e in range(width)]
     upcoming = iter(range(width, episodes))
