@@ -63,7 +63,7 @@ from pathlib import Path
 
 import torch
 from filelock import FileLock
-from tensordict import TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
 from recat_rl.files import write_json_atomic
@@ -264,7 +264,10 @@ def merge_episodes(root: str | os.PathLike, indices: list[int]) -> Path:
     """Write the listed episodes back to back into ``DIR/buffer``; return it.
 
     The buffer is built in a fresh ``.tmp-buffer-*`` folder and renamed into place; the
-    caller holds :func:`dataset_lock` (as :func:`merged_storage` does).
+    caller holds :func:`dataset_lock` (as :func:`merged_storage` does). The text leaves (the
+    ``"language_instruction"`` of each row) are written once at the end, from every episode:
+    TorchRL's ``LazyMemmapStorage`` keeps the strings of its first write for all rows, so
+    episodes collected with different instructions would otherwise all read the first one's.
     """
     if not indices:
         raise ValueError(f"indices: no finished episodes under {root}")
@@ -278,9 +281,20 @@ def merge_episodes(root: str | os.PathLike, indices: list[int]) -> Path:
     try:
         storage = LazyMemmapStorage(sum(lengths), scratch_dir=tmp)
         start = 0
+        texts: dict = {}
         for index, length in zip(indices, lengths, strict=True):  # one episode in memory at once
-            storage.set(torch.arange(start, start + length), read_episode(root, index))
+            td = read_episode(root, index)
+            storage.set(torch.arange(start, start + length), td)
+            for key in td.keys(include_nested=True):
+                value = td.get(key)
+                if isinstance(value, (NonTensorData, NonTensorStack)):
+                    texts.setdefault(key, []).extend(value.tolist())
             start += length
+        merged = storage._storage  # the memory-mapped TensorDict (no public setter for texts)
+        merged.unlock_()
+        for key, values in texts.items():
+            merged.set(key, NonTensorStack.from_list(values))
+        merged.lock_()
         storage.dumps(tmp)
         with open(tmp / "episodes.json", "w") as f:
             json.dump(indices, f)
