@@ -8,7 +8,11 @@ For every rule at d_model=256 (parameters matched to Mamba-2's count):
   chunked forward against the step loop, and both against the float64 chunked forward (the
   float64 kernels equal the plain-loop references of ``tests/test_reference_rules.py``); max
   relative error ``max |a - b| / max |b|`` of the outputs (over all steps and over the last
-  1,024) and of every state entry (angles modulo 2 pi, relative to 2 pi). Every rule but
+  1,024) and of every state entry (angles modulo 2 pi, relative to 2 pi); for Mamba-3 also of
+  its states taken back to the unrotated frame (``R(-angle)`` applied to ``ssm`` and ``prev_b``:
+  the step's float32 angle drifts as a random walk of one rounding per step and turns its whole
+  frame, which the outputs see only through relative angles, see :mod:`recat_rl.ops.mamba3`).
+  Every rule but
   attention, which is no scan (exact softmax over its cache, nothing accumulates): its loop of
   16,384 steps over a growing cache would take longer than the rest of this benchmark;
 * the kernel backend every rule ran on (:mod:`recat_rl.ops.backends`).
@@ -30,6 +34,7 @@ import torch
 from _common import RESULTS, write_results
 from recat_rl.nn import MIXERS, build_mixer, count_parameters, mixer_class
 from recat_rl.nn.mixers.selfcheck import median_time, rule_backends, step_loop
+from recat_rl.ops.mamba3 import rotate_pairs
 
 D_MODEL = 256
 LONG_T = 16_384
@@ -50,6 +55,15 @@ def angle_err(a: torch.Tensor, b: torch.Tensor) -> float:
     """Largest angle difference modulo 2 pi, relative to 2 pi."""
     d = torch.remainder(a.double() - b.double() + math.pi, 2 * math.pi) - math.pi
     return float(d.abs().max() / (2 * math.pi))
+
+
+def derotated(s):
+    """Mamba-3's ``ssm`` and ``prev_b`` in the unrotated frame: ``R(-angle)`` applied to them."""
+    minus = -s["angle"].double()
+    return dict(
+        ssm=rotate_pairs(s["ssm"].double(), minus.unsqueeze(-2)),
+        prev_b=rotate_pairs(s["prev_b"].double(), minus),
+    )
 
 
 def state_errors(s, ref) -> dict[str, float]:
@@ -76,6 +90,20 @@ def long_sequence_accuracy(rule: str, T: int) -> dict:
     y_s, s_s = torch.stack(ys, 1), state
     y_64, s_64 = mixer.double()(x.double())
     tail = slice(T - 1024, T)
+    frame = {}
+    if "angle" in s_c.keys():
+        unrotated = [derotated(z) for z in (s_c, s_s, s_64)]
+        frame = dict(
+            state_unrotated_chunked_vs_step={
+                k: max_rel(unrotated[0][k], unrotated[1][k]) for k in unrotated[0]
+            },
+            state_unrotated_chunked_vs_float64={
+                k: max_rel(unrotated[0][k], unrotated[2][k]) for k in unrotated[0]
+            },
+            state_unrotated_step_vs_float64={
+                k: max_rel(unrotated[1][k], unrotated[2][k]) for k in unrotated[0]
+            },
+        )
     return dict(
         rule=rule,
         T=T,
@@ -87,6 +115,7 @@ def long_sequence_accuracy(rule: str, T: int) -> dict:
         state_chunked_vs_step=state_errors(s_c, s_s),
         state_chunked_vs_float64=state_errors(s_c, s_64),
         state_step_vs_float64=state_errors(s_s, s_64),
+        **frame,
     )
 
 
@@ -116,10 +145,14 @@ def main() -> None:
     repeats = 3 if args.quick else 5
 
     budget = count_parameters(build_mixer("mamba2", D_MODEL, **options("mamba2")))
-    rows, timing_from = [], "this run"
-    if args.accuracy_only:
+    rows, timing_from, timing_options = [], "this run", None
+    if args.accuracy_only:  # the timing rows' machine: the last full run's, however many since
         previous = json.loads((RESULTS / "memory_rules.json").read_text())
-        rows, timing_from = previous["rows"], f"an earlier run, on {previous['machine']}"
+        timing_from = previous["timing_rows_measured_in"]
+        if timing_from == "this run":
+            timing_from = f"an earlier run, on {previous['machine']}"
+        rows = previous["rows"]
+        timing_options = previous.get("timing_rows_options", previous["options"])
     for rule in () if args.accuracy_only else MIXERS:
         opts = options(rule)
         mixer = build_mixer(rule, D_MODEL, param_budget=budget, **opts).eval()
@@ -173,6 +206,8 @@ def main() -> None:
             "backends": rule_backends(),
             "quick": args.quick,
             "timing_rows_measured_in": timing_from,
+            # the options the timing rows were measured with (they may predate today's)
+            "timing_rows_options": timing_options or {rule: options(rule) for rule in MIXERS},
             "rows": rows,
             "accuracy": accuracy,
             "accuracy_note": "attention not measured at this length: no scan, see the docstring",

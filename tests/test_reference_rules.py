@@ -374,3 +374,18 @@ def test_mamba3_float32_angle_does_not_drift_over_4096_steps():
         assert max_rel(y, y_ref) <= 1e-6, what
         assert angle_gap(s[1], s_ref[1]) <= 3e-6, (what, angle_gap(s[1], s_ref[1]))
         assert max_rel(s[0], s_ref[0]) <= 2e-5, what
+
+
+def test_mamba3_chunked_angle_is_one_float32_rounding_at_4096_steps():
+    """On float32 inputs the chunked angle is the float64 angle of the same inputs rounded once
+    (half an ulp at pi: 1.2e-7 rad): rates, increments and sum are float64. Float32 rates
+    (``pi tanh(angles)`` rounded at every step) put it ~1e-6 rad off here, 1e-5 at T=16,384."""
+    T = 4096
+    d, c, state = make_case("mamba3", T)
+    d = {k: v[:1].float() for k, v in d.items()}
+    c = {k: v.float() for k, v in c.items()}
+    s32 = tuple(s[:1].float() for s in state)
+    _, s = run_chunked("mamba3", d, c, s32, None)
+    as64 = ({k: v.double() for k, v in z.items()} for z in (d, c))
+    _, s64 = run_chunked("mamba3", *as64, tuple(x.double() for x in s32), None)
+    assert angle_gap(s[1], s64[1]) * 2 * math.pi <= 1.3e-7

@@ -26,12 +26,19 @@ The chunked form is one scalar-decay scan (:mod:`recat_rl.ops.decay_scan`). With
 ``h'_t = alpha_t h'_{t-1} + (gamma_t + s_t) x_t B~_t^T``, so
 ``y_t = h'_t C~_t - s_t (C_t . B_t) x_t + D x_t``, and the scan starts from
 ``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. Before a reset ``s_t`` needs no mask: the scan
-never carries ``h'`` across the reset, and the step's own term cancels. The cumulative angle is summed in float64 and
-reduced mod 2 pi before the rotation, so that its float32 error stays at one rounding whatever
-the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096). The step adds and
-reduces in float64 too and rounds once, when it stores the float32 angle; those roundings are
-what remains: a random walk of about 1e-5 rad after 16,384 steps. The state and the angle
-are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
+never carries ``h'`` across the reset, and the step's own term cancels.
+
+The rates ``theta_t``, the increments ``dt_t theta_t`` and the cumulative angle are computed in float64 and reduced mod 2 pi before the rotation, so that the
+chunked angle is one float32 rounding off whatever the length (an unwrapped float32 cumsum
+drifts by 1e-4 rad at T=4096; float32 rates alone, a random walk of their roundings, 1e-5 rad at
+T=16,384). The step adds and reduces in float64 too and rounds once, when it stores the float32
+angle; those roundings are what remains: a random walk of about 2e-5 rad after 16,384 steps.
+It is a slow turn of the step's whole carried frame (``ssm``, ``prev_b`` and the angle
+together), which ``y`` sees only through its change over the memory's span (only relative angles
+reach ``y``): taken back to the unrotated frame, ``R(-phi)``, the chunked and step states agree
+to float32 rounding (3e-7 at T=16,384), the raw ones to the frame's 1e-5.
+
+The state and the angle are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
 (:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
 
 Examples:
@@ -159,8 +166,8 @@ def mamba3_step(
         return fast(x, dt, A, B, C, trap, angles, state, D=D)
     cd = compute_dtype(x, dt, A, B, C, trap, angles, *state)
     xs, dt, A, B, C, trap, angles = (t.to(cd) for t in (x, dt, A, B, C, trap, angles))
-    inc = dt.unsqueeze(-1) * math.pi * angles.tanh()
-    angle = wrap_angle(state.angle.double() + inc.double()).to(cd)  # one rounding per step
+    inc = dt.double().unsqueeze(-1) * math.pi * angles.double().tanh()
+    angle = wrap_angle(state.angle.double() + inc).to(cd)  # one rounding per step
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     lam, alpha = torch.sigmoid(trap), (A * dt).exp()
     gamma, beta = lam * dt, (1 - lam) * dt * alpha
@@ -219,15 +226,16 @@ def mamba3_chunked(
         return fast(x, dt, A, B, C, trap, angles, **kw)
     cd = compute_dtype(x, dt, A, B, C, trap, angles, *(() if state is None else state))
     # gates first: a saturated pre-activation (+-inf) is a valid input, NaN is not
-    lam, theta = torch.sigmoid(trap.to(cd)), math.pi * angles.to(cd).tanh()
+    lam, theta = torch.sigmoid(trap.to(cd)), math.pi * angles.double().tanh()
     fin = FiniteInputs((x, dt, A, B, C, lam, theta), state, reset)
     if state is None:
         state = Mamba3State.zeros(Bsz, H, P, N, S, dtype=cd, device=x.device)
     else:
         state = Mamba3State(*(s.to(cd) for s in fin.states))
-    xs, dt, A, B, C, lam, theta = (t.to(cd) for t in fin.inputs)
+    xs, dt, A, B, C, lam = (t.to(cd) for t in fin.inputs[:-1])
+    theta = fin.inputs[-1]
 
-    inc = dt.unsqueeze(-1).double() * theta.double()
+    inc = dt.unsqueeze(-1).double() * theta
     angle = wrap_angle(_segment_cumsum(inc, state.angle.double(), reset)).to(cd)
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     ahead = (1 - lam[:, 1:]) * dt[:, 1:]  # (1 - lam_{t+1}) dt_{t+1}
