@@ -158,6 +158,8 @@ def loss_steps(
 
 
 P = TypeVar("P", bound="ChunkedPolicy")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+"""``torch.compile`` modes :meth:`ChunkedPolicy.compile_step` accepts."""
 
 
 class ChunkedPolicy(TensorDictSequential):
@@ -193,6 +195,36 @@ class ChunkedPolicy(TensorDictSequential):
         :func:`torchrl.modules.utils.get_primers_from_module` collects them."""
         found = get_primers_from_module(self.module, warn=False)
         return found if isinstance(found, Compose) else Compose(*[] if found is None else [found])
+
+    def compile_step(self, mode: str | None = None) -> torch.nn.Module:
+        """This policy's forward wrapped in ``torch.compile(self, mode=mode)``, for the serving
+        and evaluation step (a ``[1]`` tensordict in sequential mode, no autograd): the same
+        modules and parameters, so it gives the eager step's actions up to float rounding.
+
+        ``mode`` is one of :data:`COMPILE_MODES`; ``None`` picks ``"reduce-overhead"`` (CUDA
+        graphs) when the parameters are on CUDA, torch's ``"default"`` elsewhere. The policy
+        itself stays eager. The step has data-dependent branches (the finiteness checks of the
+        inputs, which rows replan), at which dynamo breaks the graph: it compiles the pieces in
+        between. Tested on CPU in ``"default"`` mode; the CUDA-graph path is not run (no GPU).
+        Under CUDA graphs a call's outputs live in memory that the next call overwrites: copy
+        what is kept across steps (``.clone()``, ``.cpu()``). Compiling is lazy: the first calls
+        trace and compile (about a minute for the tiny preset on a loaded 2-core CPU).
+
+        Examples:
+            >>> policy = ReCATPolicy.from_preset("tiny", action_dim=2, cameras=(), state_dim=3)
+            >>> type(policy.compile_step()).__name__
+            'OptimizedModule'
+            >>> policy.compile_step("fast")  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+            ...
+            ValueError: mode: expected None or one of ('default', 'reduce-overhead', ...), got 'fast'
+        """
+        if mode is None:
+            cuda = next(self.parameters()).device.type == "cuda"
+            mode = "reduce-overhead" if cuda else "default"
+        elif mode not in COMPILE_MODES:
+            raise ValueError(f"mode: expected None or one of {COMPILE_MODES}, got {mode!r}")
+        return torch.compile(self, mode=mode)
 
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write ``config.json`` (``self.config.to_dict()``) and ``model.safetensors`` to
