@@ -4,9 +4,10 @@ Every (task, cell, seed) trains ``examples/ppo_memory_cells.py``'s agent (TorchR
 ``GAE`` in recurrent mode, ``ClipPPOLoss``; 16 envs x 128-step rollouts, 4 epochs of 4
 minibatches, width 128, the memory shared by actor and critic) for ``--frames`` frames.
 Cells: TorchRL's ``GRUModule(128)`` and ``LSTMModule(128)``, recat cells ``MemoryCell(rule,
-128)`` with the library's defaults, ``mamba2_lm`` (the Mamba-2 mixer's own language-model
-layout, ``d_state=128, head_dim=64, expand=2``: the cell's defaults before they were sized for
-RL) and a memoryless MLP.
+128)`` with the library's defaults, a memoryless MLP, and ablations of the defaults (see
+``VARIANTS``): ``mamba2_nostart`` (no start token) and ``mamba2_lm`` (the Mamba-2 mixer's own
+language-model layout, ``d_state=128, head_dim=64, expand=2``: the cell's defaults before they
+were sized for RL).
 
 Per task and cell it reports the final return (mean return of the last 10% of training
 episodes) of each seed, their mean with a 95% t-interval over seeds, the frames/s (median over
@@ -40,18 +41,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import ppo_memory_cells as ppo
 
 TASKS = ["CountRecallEasy", "RepeatFirstEasy", "RepeatPreviousEasy"]
-CELLS = ["gru", "lstm", "mamba2", "mamba3", "mlp"]
-LM_LAYOUT = dict(d_state=128, head_dim=64, expand=2)
-"""``mamba2_lm``: the Mamba-2 mixer's own defaults, given explicitly"""
+CELLS = ["gru", "lstm", "mamba2", "mamba3", "mlp", "mamba2_nostart"]
+VARIANTS = {
+    "mamba2_nostart": ("mamba2", dict(start_token=False)),
+    "mamba2_lm": ("mamba2", dict(d_state=128, head_dim=64, expand=2)),
+}
+"""Ablations: name -> (rule, the cell options that differ from the library's defaults)"""
 
 
 def run_one(task: str, cell: str, seed: int, frames: int) -> dict:
     """One training run in a worker process (one thread)."""
     torch.set_num_threads(1)
-    config = ppo.POPGYM
-    if cell == "mamba2_lm":
-        config = dataclasses.replace(config, cell_options=LM_LAYOUT)
-    r = ppo.train(cell.removesuffix("_lm"), frames, seed, task, config)
+    config, kind = ppo.POPGYM, cell
+    if cell in VARIANTS:
+        kind, options = VARIANTS[cell]
+        config = dataclasses.replace(config, cell_options=options)
+    r = ppo.train(kind, frames, seed, task, config)
     r["cell"] = cell
     return r
 
@@ -163,7 +168,7 @@ def main() -> None:
     p.add_argument("--tasks", type=lambda s: s.split(","), default=TASKS)
     p.add_argument("--cells", type=lambda s: s.split(","), default=CELLS)
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=200_000)
+    p.add_argument("--frames", type=int, default=150_000)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--name", default="ppo_memory_cells", help="results file stem")
     args = p.parse_args()

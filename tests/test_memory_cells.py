@@ -18,6 +18,7 @@ from torchrl.modules import set_recurrent_mode
 from recat_rl.envs.cue_recall import CueRecallEnv
 from recat_rl.modules import MemoryCell, RecurrentMemory, make_memory_cell
 from recat_rl.modules.memory_cell import MemoryCell as _MemoryCell
+from recat_rl.modules.recurrent import without_next_state
 
 D, CUES = 16, 3
 SMALL = {
@@ -43,9 +44,12 @@ def actor(cell) -> TensorDictSequential:
 
 
 def cell_of(kind: str):
-    return make_memory_cell(
+    cell = make_memory_cell(
         kind, D, in_key="embed", out_key="features", state_key_prefix=("mem",), **SMALL[kind]
     )
+    if isinstance(cell, MemoryCell):  # a trained start token: replays must place it alike
+        torch.nn.init.normal_(cell.start_token)
+    return cell
 
 
 def make_env(cell, n: int = 3, parallel: bool = False, length=(4, 9)):
@@ -179,6 +183,47 @@ def test_kv_cache_kept_out_of_storage_with_whole_episode_slices():
     memory.strict = True
     with pytest.raises(KeyError, match=r"block1.*missing.*strict=True"):
         replay(policy, sample[:, 1:])
+
+
+def test_start_token_marks_exactly_the_first_step_of_each_episode():
+    """The token enters at a true episode start only: in sequential steps, in a recurrent row
+    that holds two episodes, and not at a row that continues an episode from its state."""
+    torch.manual_seed(0)
+    with_token = MemoryCell("mamba2", D, in_key="x", out_key="y", d_state=8, head_dim=8)
+    torch.nn.init.normal_(with_token.start_token)
+    plain = MemoryCell(
+        "mamba2", D, in_key="x", out_key="y", start_token=False, d_state=8, head_dim=8
+    )
+    plain.mixer.load_state_dict(with_token.mixer.state_dict())
+    x = torch.randn(1, 6, D)
+    is_init = torch.zeros(1, 6, 1, dtype=torch.bool)
+    is_init[0, 0] = is_init[0, 3] = True
+    shifted = x.clone()
+    shifted[0, [0, 3]] += with_token.start_token.detach()
+    with set_recurrent_mode(True), torch.no_grad():
+        got = with_token(TensorDict(x=x, is_init=is_init, batch_size=[1, 6]))
+        want = plain(TensorDict(x=shifted, is_init=is_init, batch_size=[1, 6]))["y"]
+        torch.testing.assert_close(got["y"], want)
+        with without_next_state(with_token):  # one scan with a reset at step 3
+            one_pass = with_token(TensorDict(x=x, is_init=is_init, batch_size=[1, 6]))["y"]
+        torch.testing.assert_close(one_pass, want, atol=1e-5, rtol=1e-5)
+        # steps 4-5 as a replayed slice: it starts mid-episode from the state stored after
+        # step 3, with is_init set at its start (as SliceSampler marks slice starts)
+        head = with_token(TensorDict(x=x[:, :4], is_init=is_init[:, :4], batch_size=[1, 4]))
+        slice_init = torch.tensor([[[True], [False]]])
+        tail = TensorDict(x=x[:, 4:], is_init=slice_init, batch_size=[1, 2])
+        for key in with_token.state_keys():
+            tail[key] = head["next", key][:, 3:].expand(1, 2, *head["next", key].shape[2:])
+        torch.testing.assert_close(with_token(tail)["y"], want[:, 4:], atol=1e-5, rtol=1e-5)
+    td = TensorDict(x=x[:, 0], is_init=is_init[:, 0], batch_size=[1])
+    with torch.no_grad():
+        steps = []
+        for t in range(6):
+            td["x"], td["is_init"] = x[:, t], is_init[:, t]
+            td = with_token(td)
+            steps.append(td["y"])
+            td = td.exclude("y").update(td["next"]).exclude("next")
+    torch.testing.assert_close(torch.stack(steps, 1), want, atol=1e-5, rtol=1e-5)
 
 
 def test_bad_input_names_the_key():

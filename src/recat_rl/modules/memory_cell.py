@@ -83,6 +83,13 @@ class MemoryCell(RecurrentModule):
         d_model: the width (needed with a rule name).
         in_key / out_key: input and output keys (default ``("recat","z")`` / ``("recat","m")``).
         state_key_prefix: the state of mixer entry ``e`` lives at ``(*state_key_prefix, *e)``.
+        start_token: add a learned vector (zeros at init) to the input at the first step of
+            every episode, the begin-of-sequence token a language model's SSM reads: a mixer
+            whose gates see only the current input cannot otherwise tell an episode's first
+            step from any other (to keep the first observation and ignore the rest, POPGym's
+            ``RepeatFirst``), where a GRU's gates see its state. "First step" is part of the
+            state (entry ``started``, 0 until the first step, 1 after), so it means the same in
+            both modes and in replayed slices that start mid-episode.
         is_init_key / strict / next_state: as in :class:`~recat_rl.modules.recurrent.
             RecurrentModule`. Without ``next_state``, rows whose inner ``is_init`` steps store
             zeros (collector batches) also run as one scan with resets instead of one scan per
@@ -100,6 +107,7 @@ class MemoryCell(RecurrentModule):
         out_key: NestedKey = keys.M,
         state_key_prefix: Sequence[str] = (*keys.MEMORY, "cell"),
         is_init_key: NestedKey = keys.IS_INIT,
+        start_token: bool = True,
         strict: bool = False,
         next_state: bool = True,
         **options,
@@ -113,39 +121,64 @@ class MemoryCell(RecurrentModule):
                 raise ValueError(f"d_model: required to build the {rule!r} mixer")
             mixer = build_mixer(rule, d_model, **{**cell_defaults(rule, d_model), **options})
         prefix, shapes = tuple(state_key_prefix), mixer.state_shapes()
+        specs = {(*prefix, k): spec for k, spec in shapes.items()}
+        self._started_key = (*prefix, "started") if start_token else None
+        if start_token:
+            if "started" in shapes:
+                raise ValueError(f"{rule!r}: the mixer has a state entry 'started' already")
+            specs[self._started_key] = ((1,), torch.float32)
         super().__init__(
             {in_key: (mixer.d_model,)},
             [out_key],
-            {(*prefix, k): spec for k, spec in shapes.items()},
+            specs,
             is_init_key=is_init_key,
             strict=strict,
             next_state=next_state,
         )
         self.mixer = mixer
-        self._mixer_keys = dict(zip(self._state_specs, shapes, strict=True))
+        self.start_token = torch.nn.Parameter(torch.zeros(mixer.d_model)) if start_token else None
+        self._mixer_keys = dict(zip(list(self._state_specs)[: len(shapes)], shapes, strict=True))
         self.in_key, self.out_key = in_key, out_key
 
     @property
     def d_model(self) -> int:
         return self.mixer.d_model
 
+    def _with_start(
+        self, x: torch.Tensor, state: Tensors, reset: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, Tensors]:
+        """The mixer's input ``x + start_token * fresh`` and the ``started`` entry after ``x``'s
+        steps (``x`` and nothing for a cell without a start token). ``fresh`` is 1 at an
+        episode's first step: step 0 where the ``started`` state is 0, a later step of a
+        ``[N, T, D]`` input where ``reset`` is true."""
+        if self._started_key is None:
+            return x, {}
+        started = state[self._started_key]  # [N, 1]
+        fresh = 1 - started
+        if x.dim() == 3:
+            later = torch.zeros_like(x[:, 1:, :1]) if reset is None else reset[:, 1:, None]
+            fresh = torch.cat([fresh.unsqueeze(1), later.to(x.dtype)], dim=1)
+        return x + fresh * self.start_token, {self._started_key: torch.ones_like(started)}
+
     def step(self, inputs: Tensors, state: Tensors) -> tuple[Tensors, Tensors]:
         """The mixer's step (:meth:`~recat_rl.nn.mixers.base.Mixer.step_entries`)."""
-        y, new = self.mixer.step_entries(
-            inputs[self.in_key], {m: state[k] for k, m in self._mixer_keys.items()}
-        )
-        return {self.out_key: y}, {k: new[m] for k, m in self._mixer_keys.items()}
+        x, started = self._with_start(inputs[self.in_key], state)
+        y, new = self.mixer.step_entries(x, {m: state[k] for k, m in self._mixer_keys.items()})
+        return {self.out_key: y}, {**{k: new[m] for k, m in self._mixer_keys.items()}, **started}
 
     def sequence(
         self, inputs: Tensors, state0: Tensors, reset: torch.Tensor | None
     ) -> tuple[Tensors, Tensors]:
         """The mixer's chunked scan from ``state0``, with ``reset``."""
-        x = inputs[self.in_key]
+        x, started = self._with_start(inputs[self.in_key], state0, reset)
         state = TensorDict(
             {m: state0[k] for k, m in self._mixer_keys.items()}, batch_size=[x.shape[0]]
         )
         y, final = self.mixer(x, state, reset)
-        return {self.out_key: y}, {k: final[m] for k, m in self._mixer_keys.items()}
+        return {self.out_key: y}, {
+            **{k: final[m] for k, m in self._mixer_keys.items()},
+            **started,
+        }
 
 
 def make_memory_cell(
