@@ -59,6 +59,7 @@ def run_one(task: str, cell: str, seed: int, frames: int) -> dict:
         config = dataclasses.replace(config, cell_options=options)
     r = ppo.train(kind, frames, seed, task, config)
     r["cell"] = cell
+    r["curve"] = binned_curve(r["curve"], frames)  # thousands of episodes: keep the bins
     return r
 
 
@@ -102,11 +103,18 @@ def summarize(runs: list[dict]) -> list[dict]:
     return rows
 
 
-def binned_curve(curve: list[list[float]], frames: int, bins: int = 40) -> list[float | None]:
-    """Mean episode return per frame bin (``None`` for a bin no episode ended in)."""
-    sums, counts = [0.0] * bins, [0] * bins
+BINS = 40
+"""the learning curve of a run is kept as the mean episode return in each of BINS frame bins"""
+
+
+def binned_curve(curve: list, frames: int) -> list[float | None]:
+    """Mean episode return per frame bin (``None`` for a bin no episode ended in) of a run's
+    ``(frames, return)`` pairs; a curve binned already is returned as it is."""
+    if len(curve) == BINS and not any(isinstance(p, list) for p in curve):
+        return curve
+    sums, counts = [0.0] * BINS, [0] * BINS
     for at, ret in curve:
-        b = min(bins - 1, int(at * bins / frames))
+        b = min(BINS - 1, int(at * BINS / frames))
         sums[b] += ret
         counts[b] += 1
     return [s / c if c else None for s, c in zip(sums, counts, strict=True)]
@@ -119,21 +127,20 @@ def plot(runs: list[dict], frames: int, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(r["task"] for r in runs))
+    cells = list(dict.fromkeys(r["cell"] for r in runs))
+    colors = {c: plt.cm.tab10(i % 10) for i, c in enumerate(cells)}  # one colour per cell
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
-    bins = 40
-    x = [(i + 0.5) * frames / bins for i in range(bins)]
+    x = [(i + 0.5) * frames / BINS for i in range(BINS)]
     for ax, task in zip(axes[0], tasks, strict=True):
-        for cell in dict.fromkeys(r["cell"] for r in runs if r["task"] == task):
-            curves = [
-                binned_curve(r["curve"], frames, bins)
-                for r in runs
-                if r["task"] == task and r["cell"] == cell
-            ]
+        for cell in cells:
+            curves = [r["curve"] for r in runs if r["task"] == task and r["cell"] == cell]
+            if not curves:
+                continue
             mean = []
-            for i in range(bins):
+            for i in range(BINS):
                 vals = [c[i] for c in curves if c[i] is not None]
                 mean.append(statistics.fmean(vals) if vals else math.nan)
-            ax.plot(x, mean, label=f"{cell} ({len(curves)} seeds)")
+            ax.plot(x, mean, color=colors[cell], label=f"{cell} ({len(curves)} seeds)")
         ax.set_title(task)
         ax.set_xlabel("frames")
         ax.set_ylabel("episode return")
@@ -146,7 +153,7 @@ def plot(runs: list[dict], frames: int, path: Path) -> None:
     plt.close(fig)
 
 
-def payload(args, runs: list[dict], started: float) -> dict:
+def payload(args, runs: list[dict], started: float, earlier_s: float) -> dict:
     return dict(
         command="python benchmarks/ppo_memory_cells.py " + " ".join(sys.argv[1:]),
         setting=dict(
@@ -158,7 +165,7 @@ def payload(args, runs: list[dict], started: float) -> dict:
         tasks=args.tasks,
         cells=args.cells,
         seeds=args.seeds,
-        wall_s=time.perf_counter() - started,
+        wall_s=earlier_s + time.perf_counter() - started,
         summary=summarize(runs),
         runs=runs,
     )
@@ -178,13 +185,16 @@ def main() -> None:
     if "gru" not in args.cells:
         p.error("--cells: the GRUModule baseline 'gru' must run in the same benchmark")
     path = RESULTS / f"{args.name}.json"
-    runs = []
+    runs, earlier_s = [], 0.0
     if path.exists():  # resume: keep the finished runs of the same setting
         import json
 
         old = json.loads(path.read_text())
         if old.get("setting", {}).get("frames") == args.frames:
             runs = [r for r in old["runs"] if r["task"] in args.tasks and r["cell"] in args.cells]
+            for r in runs:
+                r["curve"] = binned_curve(r["curve"], args.frames)
+            earlier_s = old.get("wall_s", 0.0)  # the interrupted runs' wall time
     done = {(r["task"], r["cell"], r["seed"]) for r in runs}
     todo = [
         (task, cell, seed)
@@ -205,8 +215,8 @@ def main() -> None:
                 f"return {r['final_return']:+.3f}  {r['frames_per_s']:6.0f} frames/s",
                 flush=True,
             )
-            write_results(args.name, payload(args, runs, started))
-    data = payload(args, runs, started)
+            write_results(args.name, payload(args, runs, started, earlier_s))
+    data = payload(args, runs, started, earlier_s)
     write_results(args.name, data)
     plot(runs, args.frames, RESULTS / f"{args.name}.png")
     print(
