@@ -61,6 +61,9 @@ class RecurrentMemory(MemoryCell):
         ffn: per block, whether it has an FFN (default: only attention blocks).
         options: per-rule mixer options, e.g. ``{"mamba2": {"d_state": 128}}``.
         in_key / out_key / state_key_prefix / is_init_key: as in :class:`MemoryCell`.
+
+    The stack is the paper's: it reads no start token (``MemoryCell``'s ``start_token`` is off;
+    its causal attention block sees where an episode starts).
     """
 
     def __init__(
@@ -84,6 +87,7 @@ class RecurrentMemory(MemoryCell):
             out_key=out_key,
             state_key_prefix=state_key_prefix,
             is_init_key=is_init_key,
+            start_token=False,
         )
 
     @classmethod

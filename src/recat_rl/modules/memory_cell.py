@@ -95,7 +95,8 @@ class MemoryCell(RecurrentModule):
             zeros (collector batches) also run as one scan with resets instead of one scan per
             piece length.
         **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...); those not
-            given take :func:`cell_defaults`, not the mixer's own (language-model) defaults.
+            given take :func:`cell_defaults`, not the mixer's own (language-model) defaults. A
+            ``param_budget`` counts the cell's parameters, the start token included.
     """
 
     def __init__(
@@ -119,7 +120,10 @@ class MemoryCell(RecurrentModule):
         else:
             if d_model is None:
                 raise ValueError(f"d_model: required to build the {rule!r} mixer")
-            mixer = build_mixer(rule, d_model, **{**cell_defaults(rule, d_model), **options})
+            options = {**cell_defaults(rule, d_model), **options}
+            if start_token and "param_budget" in options:  # the budget covers the token too
+                options["param_budget"] -= d_model
+            mixer = build_mixer(rule, d_model, **options)
         prefix, shapes = tuple(state_key_prefix), mixer.state_shapes()
         specs = {(*prefix, k): spec for k, spec in shapes.items()}
         self._started_key = (*prefix, "started") if start_token else None
