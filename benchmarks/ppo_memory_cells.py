@@ -5,9 +5,10 @@ Every (task, cell, seed) trains ``examples/ppo_memory_cells.py``'s agent (TorchR
 minibatches, width 128, the memory shared by actor and critic) for ``--frames`` frames.
 Cells: TorchRL's ``GRUModule(128)`` and ``LSTMModule(128)``, recat cells ``MemoryCell(rule,
 128)`` with the library's defaults, a memoryless MLP, and ablations of the defaults (see
-``VARIANTS``): ``mamba2_nostart`` and ``mamba3_nostart`` (no start token) and ``mamba2_lm`` (the Mamba-2 mixer's own
-language-model layout, ``d_state=128, head_dim=64, expand=2``: the cell's defaults before they
-were sized for RL).
+``VARIANTS``): ``mamba2_nostart`` and ``mamba3_nostart`` (no start token), ``mamba2_lm`` (the
+Mamba-2 mixer's own language-model layout, ``d_state=128, head_dim=64, expand=2``: the cell's
+defaults before they were sized for RL) and ``mamba3_narrow`` (Mamba-3 in the Mamba-2 cell's
+layout at 128, 4 heads of 32 x 16 without expansion, against its default 16 heads of 16 x 16).
 
 Per task and cell it reports the final return (mean return of the last 10% of training
 episodes) of each seed, their mean with a 95% t-interval over seeds, the frames/s (median over
@@ -41,11 +42,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import ppo_memory_cells as ppo
 
 TASKS = ["CountRecallEasy", "RepeatFirstEasy", "RepeatPreviousEasy"]
-CELLS = ["gru", "lstm", "mamba2", "mamba3", "mlp", "mamba2_nostart", "mamba3_nostart"]
+CELLS = [
+    "gru",
+    "lstm",
+    "mamba2",
+    "mamba3",
+    "mlp",
+    "mamba2_nostart",
+    "mamba3_nostart",
+    "mamba3_narrow",
+]
 VARIANTS = {
     "mamba2_nostart": ("mamba2", dict(start_token=False)),
     "mamba3_nostart": ("mamba3", dict(start_token=False)),
     "mamba2_lm": ("mamba2", dict(d_state=128, head_dim=64, expand=2)),
+    "mamba3_narrow": ("mamba3", dict(d_state=16, head_dim=32, expand=1)),
 }
 """Ablations: name -> (rule, the cell options that differ from the library's defaults)"""
 

@@ -239,7 +239,7 @@ def gated_delta_rule_step(
     scale = K**-0.5 if scale is None else scale
     q, k, v, la, b = (x.to(ct) for x in (q, k, v, log_alpha, beta))
     S = la.exp()[..., None, None] * state.to(ct)
-    u = b.unsqueeze(-1) * (v - torch.einsum("bhkv,bhk->bhv", S, k))
-    S = S + k.unsqueeze(-1) * u.unsqueeze(-2)
-    o = scale * torch.einsum("bhkv,bhk->bhv", S, q)
+    u = b.unsqueeze(-1) * (v - torch.linalg.vecdot(S, k.unsqueeze(-1), dim=-2))  # S~^T k
+    S = torch.addcmul(S, k.unsqueeze(-1), u.unsqueeze(-2))
+    o = scale * torch.linalg.vecdot(S, q.unsqueeze(-1), dim=-2)
     return o.to(dtype), S

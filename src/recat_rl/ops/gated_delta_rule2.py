@@ -215,7 +215,7 @@ def gated_delta_rule2_step(
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     q, k, v, g, b, w = (x.to(ct) for x in (q, k, v, log_decay, erase, write))
     S = g.exp().unsqueeze(-1) * state.to(ct)
-    u = w * v - torch.einsum("bhkv,bhk->bhv", S, b * k)
-    S = S + k.unsqueeze(-1) * u.unsqueeze(-2)
-    o = scale * torch.einsum("bhkv,bhk->bhv", S, q)
+    u = w * v - torch.linalg.vecdot(S, (b * k).unsqueeze(-1), dim=-2)  # S~^T (b*k)
+    S = torch.addcmul(S, k.unsqueeze(-1), u.unsqueeze(-2))
+    o = scale * torch.linalg.vecdot(S, q.unsqueeze(-1), dim=-2)
     return o.to(dtype), S

@@ -174,7 +174,7 @@ def mamba3_step(
     h = state.ssm.to(cd) * alpha[..., None, None]
     h = h + (beta[..., None] * state.prev_x.to(cd))[..., None] * state.prev_b.to(cd)[..., None, :]
     h = h + (gamma[..., None] * xs)[..., None] * Bt[..., None, :]
-    y = torch.einsum("bhpn,bhn->bhp", h, Ct)
+    y = torch.linalg.vecdot(h, Ct.unsqueeze(-2))  # h C~
     if D is not None:
         y = y + xs * D.to(cd)[..., None]
     return y.to(x.dtype), Mamba3State(h, angle, Bt, xs)

@@ -17,7 +17,9 @@ chunked form is NaN throughout, where the step form may stay finite for some inp
 non-finite ``q`` only spoils its own step): the chunked form never hides a non-finite value.
 A ``-inf`` log decay counts as non-finite.
 
-:class:`FiniteInputs` does the three for a kernel.
+:class:`FiniteInputs` does the three for a kernel; when every input and state is finite (one
+``any()`` per call, a device sync on GPU; not under ``torch.func`` transforms, which allow no
+data-dependent branch) it passes them through untouched and adds nothing to the autograd graph.
 
 Examples:
     >>> import torch
@@ -117,10 +119,18 @@ class FiniteInputs:
     ) -> None:
         self.bad, self.reset = bad_steps(*inputs), reset
         self.state_bad = None if states is None else bad_state(*states)
+        self.clean = not _under_functorch(self.bad) and not bool(
+            self.bad.any() or (states is not None and self.state_bad.any())
+        )
+        if self.clean:  # the common case: no masking ops on the autograd graph
+            self.inputs, self.states = tuple(inputs), None if states is None else tuple(states)
+            return
         self.inputs = tuple(zero_bad(t, self.bad) for t in inputs)
         self.states = None if states is None else tuple(zero_bad(s, self.state_bad) for s in states)
 
     def finish(self, y: torch.Tensor, *final: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``y [B, T, H, ...]`` and the final states ``[B, H, ...]``, NaN where reached."""
+        if self.clean:
+            return (y, *final)
         reach = reached_by(self.bad, self.reset, self.state_bad)
         return (poison(y, reach), *(poison(s, reach[:, -1]) for s in final))

@@ -160,7 +160,7 @@ class Mamba2(Mixer):
         xs = xs.view(n, G, H // G, P, 1)
         h = h0.view(n, G, H // G, P, N) * torch.exp(dt * -self.A_log.exp().view(G, H // G, 1, 1))
         h = torch.addcmul(h, xs * dt, B.view(n, G, 1, 1, N))
-        y = torch.matmul(h.view(n, G, -1, N), C.view(n, G, N, 1)).view(n, H, P)
+        y = torch.linalg.vecdot(h.view(n, G, -1, N), C.view(n, G, 1, N)).view(n, H, P)
         y = torch.addcmul(y, xs.view(n, H, P), self.D.unsqueeze(-1)).to(x.dtype).flatten(-2)
         g = (y * F.silu(z)).view(n, G, -1)  # GatedRMSNorm, fused per group
         y = F.rms_norm(g, (g.shape[-1],), eps=self.norm.eps).view(n, -1) * self.norm.weight

@@ -36,6 +36,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -45,7 +46,8 @@ from torch import nn
 
 from recat_rl.nn.mixers.base import Mixer, StateShapes
 from recat_rl.nn.mixers.mamba2 import head_multiples, init_dt_bias, inner_width
-from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step
+from recat_rl.ops.backends import fast_kernel
+from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step, wrap_angle
 from recat_rl.ops.precision import compute_dtype
 
 BC_NORM_EPS = 1e-5  # the official module's B/C RMSNorm eps
@@ -172,6 +174,41 @@ class Mamba3(Mixer):
         return self._out(y, z), TensorDict(s._asdict(), batch_size=state.batch_size)
 
     def _step(self, x, state):
-        z, kin = self._inputs(x)
-        y, s = mamba3_step(**kin, state=self._state(state), D=self.D, backend=self.backend)
-        return self._out(y, z), TensorDict(s._asdict(), batch_size=state.batch_size)
+        y, new = self.step_entries(x, state)
+        return y, TensorDict(new, batch_size=state.batch_size)
+
+    def step_entries(self, x, state):
+        """One step written out for speed, the math of :func:`~recat_rl.ops.mamba3.mamba3_step`
+        (``B`` and ``C`` normalised and rotated together, ``cos``/``sin`` once, the two
+        outer products as ``addcmul``); on a fast backend, its step kernel."""
+        if fast_kernel("mamba3", "step", self.backend, x) is not None:
+            z, kin = self._inputs(x)
+            y, s = mamba3_step(**kin, state=self._state(state), D=self.D, backend=self.backend)
+            return self._out(y, z), s._asdict()
+        n, H, P, N, S = x.shape[0], self.n_heads, self.head_dim, self.d_state, self.num_rope_angles
+        ssm = state["ssm"]
+        cd = ssm.dtype  # the state's float32 (float64) compute dtype, as mamba3_step's
+        z, xs, BC, dd_dt, dd_A, trap, rates = torch.split(
+            self.in_proj(x), [self.d_inner, self.d_inner, 2 * N, H, H, H, S], -1
+        )
+        BC = F.rms_norm(BC.view(n, 2, 1, N), (N,), eps=BC_NORM_EPS)
+        weight = torch.stack([self.B_norm.weight, self.C_norm.weight]).unsqueeze(1)  # [2,1,N]
+        bias = torch.stack([self.B_bias, self.C_bias])  # [2,H,N]
+        BC = torch.addcmul(bias, BC, weight).to(cd)  # [n,2,H,N]
+        xs, trap = xs.to(cd).view(n, H, P), trap.to(cd)
+        dt = F.softplus(dd_dt.to(cd) + self.dt_bias.to(cd))
+        A = -heavy_tail(dd_A.to(cd)).clamp(min=self.A_floor)
+        inc = dt.double().unsqueeze(-1) * (math.pi * rates.double().tanh()).unsqueeze(-2)
+        angle = wrap_angle(state["angle"].double() + inc).to(cd)  # [n,H,S], one rounding
+        cos, sin = angle.cos().unsqueeze(1), angle.sin().unsqueeze(1)
+        u1, u2 = BC[..., 0 : 2 * S : 2], BC[..., 1 : 2 * S : 2]
+        turned = torch.stack([u1 * cos - u2 * sin, u1 * sin + u2 * cos], -1).flatten(-2)
+        Bt, Ct = torch.cat([turned, BC[..., 2 * S :]], -1).unbind(1)
+        lam, alpha = torch.sigmoid(trap), (A * dt).exp()
+        left = ((1 - lam) * dt * alpha).unsqueeze(-1) * state["prev_x"]  # beta_t x_{t-1}
+        h = ssm * alpha[..., None, None]
+        h = torch.addcmul(h, left.unsqueeze(-1), state["prev_b"].unsqueeze(-2))
+        h = torch.addcmul(h, ((lam * dt).unsqueeze(-1) * xs).unsqueeze(-1), Bt.unsqueeze(-2))
+        y = torch.linalg.vecdot(h, Ct.unsqueeze(-2))  # h C~ (a batched matvec is slower)
+        y = torch.addcmul(y, xs, self.D.to(cd).unsqueeze(-1)).to(x.dtype)
+        return self._out(y, z), {"ssm": h, "angle": angle, "prev_b": Bt, "prev_x": xs}
