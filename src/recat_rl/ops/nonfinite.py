@@ -57,6 +57,11 @@ def bad_state(*states: torch.Tensor) -> torch.Tensor:
     return bad
 
 
+def _under_functorch(t: torch.Tensor) -> bool:
+    """``t`` is a ``torch.func`` (``vmap``, ``grad``) wrapped tensor: no data-dependent branch."""
+    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
 def _leading(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return mask.view(*mask.shape, *(1,) * (t.dim() - mask.dim()))
 
