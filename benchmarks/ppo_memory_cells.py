@@ -37,6 +37,7 @@ from pathlib import Path
 import torch
 
 from _common import RESULTS, write_results
+from recat_rl.workers import worker_pool
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import ppo_memory_cells as ppo
@@ -216,7 +217,7 @@ def main() -> None:
     ]
     print(f"{len(done)} runs already in {path.name}, {len(todo)} to go", flush=True)
     started = time.perf_counter()
-    with concurrent.futures.ProcessPoolExecutor(args.workers) as pool:
+    with worker_pool(args.workers, start_method="fork") as pool:
         futures = {pool.submit(run_one, *job, args.frames): job for job in todo}
         for i, fut in enumerate(concurrent.futures.as_completed(futures), 1):
             r = fut.result()

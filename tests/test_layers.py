@@ -2,8 +2,8 @@
 
 Every ``import`` of a ``recat_rl`` module in ``src/`` (at module level or inside a function) is
 read with :mod:`ast`; the importing package may import only the packages :data:`MAY_IMPORT`
-lists for it. ``keys``, ``logs`` and ``files`` import nothing of the package and every layer may
-use them.
+lists for it. ``keys``, ``logs``, ``files`` and ``workers`` import nothing of the package and
+every layer may use them.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = SRC / "recat_rl"
-LEAVES = {"keys", "logs", "files"}
+LEAVES = {"keys", "logs", "files", "workers"}
 CORE = {"ops", "nn", "modules"}
 BELOW_TRAINING = CORE | {"baselines", "envs", "data"}
 BELOW_TOP = BELOW_TRAINING | {"training", "evaluation"}

@@ -51,9 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +75,7 @@ from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.config import TrainConfig
 from recat_rl.training.imitation import ImitationConfig, load_policy, train
 from recat_rl.training.methods import method_config
+from recat_rl.workers import worker_pool
 
 EVAL_SEED = 10_000
 """reset seed of evaluation rollout 0 (rollout i uses ``EVAL_SEED + i``)"""
@@ -237,8 +236,7 @@ def _train_all(cfg: StudyConfig, data: Path, task_dir: Path) -> dict[str, float]
         raise ValueError(f"train_workers: expected a positive int, got {cfg.train_workers}")
     if cfg.train_workers == 1 or len(cfg.methods) == 1:
         return {m: _timed_train(cfg, data, task_dir / m, m) for m in cfg.methods}
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(cfg.train_workers, mp_context=context) as pool:
+    with worker_pool(cfg.train_workers) as pool:
         futures = {m: pool.submit(_timed_train, cfg, data, task_dir / m, m) for m in cfg.methods}
         return {m: f.result() for m, f in futures.items()}
 
