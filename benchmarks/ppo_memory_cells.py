@@ -217,7 +217,7 @@ def main() -> None:
     ]
     print(f"{len(done)} runs already in {path.name}, {len(todo)} to go", flush=True)
     started = time.perf_counter()
-    with worker_pool(args.workers, start_method="fork") as pool:
+    with worker_pool(args.workers) as pool:
         futures = {pool.submit(run_one, *job, args.frames): job for job in todo}
         for i, fut in enumerate(concurrent.futures.as_completed(futures), 1):
             r = fut.result()
