@@ -83,12 +83,12 @@ def call(rule: str, form: str, d: dict, c: dict, state: tuple, reset, backend: s
             y, h = ssd_chunked(**d, **c, state=state[0], reset=reset, **kw)
         return y, (h,)
     if rule == "mamba3":
-        s = Mamba3State(*state)
+        s = Mamba3State(*state, torch.zeros_like(state[1]))  # angle_lo: no rounding error yet
         if form == "step":
             y, s = mamba3_step(**d, **c, state=s, **kw)
         else:
             y, s = mamba3_chunked(**d, **c, state=s, reset=reset, **kw)
-        return y, tuple(s)
+        return y, tuple(s)[:4]  # the fast kernels carry no angle_lo: compare the official four
     chunked, step = {
         "gated_deltanet": (gated_delta_rule_chunked, gated_delta_rule_step),
         "gated_deltanet2": (gated_delta_rule2_chunked, gated_delta_rule2_step),

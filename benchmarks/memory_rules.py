@@ -10,8 +10,9 @@ For every rule at d_model=256 (parameters matched to Mamba-2's count):
   relative error ``max |a - b| / max |b|`` of the outputs (over all steps and over the last
   1,024) and of every state entry (angles modulo 2 pi, relative to 2 pi); for Mamba-3 also of
   its states taken back to the unrotated frame (``R(-angle)`` applied to ``ssm`` and ``prev_b``:
-  the step's float32 angle drifts as a random walk of one rounding per step and turns its whole
-  frame, which the outputs see only through relative angles, see :mod:`recat_rl.ops.mamba3`).
+  the frame turns with any difference in the cumulative angle, which the outputs see only
+  through relative angles, see :mod:`recat_rl.ops.mamba3`; the angle is compared as the state
+  carries it, ``angle + angle_lo``).
   Every rule but
   attention, which is no scan (exact softmax over its cache, nothing accumulates): its loop of
   16,384 steps over a growing cache would take longer than the rest of this benchmark;
@@ -57,9 +58,14 @@ def angle_err(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(d.abs().max() / (2 * math.pi))
 
 
+def carried_angle(s) -> torch.Tensor:
+    """Mamba-3's angle as its state carries it: ``angle + angle_lo`` (the float32 pair), float64."""
+    return s["angle"].double() + s["angle_lo"].double()
+
+
 def derotated(s):
     """Mamba-3's ``ssm`` and ``prev_b`` in the unrotated frame: ``R(-angle)`` applied to them."""
-    minus = -s["angle"].double()
+    minus = -carried_angle(s)
     return dict(
         ssm=rotate_pairs(s["ssm"].double(), minus.unsqueeze(-2)),
         prev_b=rotate_pairs(s["prev_b"].double(), minus),
@@ -67,13 +73,18 @@ def derotated(s):
 
 
 def state_errors(s, ref) -> dict[str, float]:
-    keys = s.keys(include_nested=True, leaves_only=True)
-    return {
-        "/".join(k) if isinstance(k, tuple) else k: (angle_err if k == "angle" else max_rel)(
-            s[k], ref[k]
-        )
-        for k in keys
-    }
+    """Max relative error of every state entry; Mamba-3's angle as the pair carries it (its
+    ``angle_lo`` is compared inside ``angle``)."""
+    errors = {}
+    for k in s.keys(include_nested=True, leaves_only=True):
+        if k == "angle_lo":
+            continue
+        name = "/".join(k) if isinstance(k, tuple) else k
+        if k == "angle":
+            errors[name] = angle_err(carried_angle(s), carried_angle(ref))
+        else:
+            errors[name] = max_rel(s[k], ref[k])
+    return errors
 
 
 @torch.inference_mode()

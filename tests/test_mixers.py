@@ -51,6 +51,9 @@ def test_forward_equals_step_loop(rule, dtype, tol, batch, with_reset):
             y_loop, s_loop = step_loop(mixer.step, x, s0, reset)
             assert rel_rms(y, y_loop) <= tol, (rule, T)
             for key in s_loop.keys(include_nested=True, leaves_only=True):
+                if key == "angle_lo":  # Mamba-3's rounding error of its angle: below an ulp
+                    assert float((s[key] - s_loop[key]).abs().max()) <= 1e-6, (rule, T)
+                    continue
                 assert rel_rms(s[key].double(), s_loop[key].double()) <= tol, (rule, T, key)
 
 
@@ -144,3 +147,29 @@ def test_selfcheck_runs_every_registered_rule(capsys):
     assert main(["--d-model", "64", "--T", "20", "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert all(rule in out for rule in MIXERS) and "all rules agree" in out
+
+
+def test_mamba3_mixer_step_is_the_kernel_step():
+    """The Mamba-3 mixer's written-out step is :func:`recat_rl.ops.mamba3.mamba3_step` on the
+    layer's inputs, the angle carried as its float32 pair: after 2,000 float32 steps the
+    carried angles (``angle + angle_lo``) agree to 1e-9 rad (dropping ``angle_lo`` leaves a
+    float32 rounding per step: ~1e-6 rad)."""
+    from tensordict import TensorDict
+
+    from recat_rl.ops.mamba3 import mamba3_step
+
+    mixer = make("mamba3")
+
+    def kernel_step(x_t, state):
+        z, kin = mixer._inputs(x_t)
+        y, s = mamba3_step(**kin, state=mixer._state(state), D=mixer.D)
+        return mixer._out(y, z), TensorDict(s._asdict(), batch_size=[x_t.shape[0]])
+
+    x = torch.randn(2, 2000, D)
+    with torch.no_grad():
+        y, s = step_loop(mixer.step, x, mixer.init_state(2), None)
+        y_ref, s_ref = step_loop(kernel_step, x, mixer.init_state(2), None)
+    assert rel_rms(y, y_ref) <= 1e-5
+    carried = [t["angle"].double() + t["angle_lo"].double() for t in (s, s_ref)]
+    gap = torch.remainder(carried[0] - carried[1] + torch.pi, 2 * torch.pi) - torch.pi
+    assert float(gap.abs().max()) <= 1e-9

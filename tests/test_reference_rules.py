@@ -156,13 +156,33 @@ REFERENCE = {
 }
 
 
+def kernel_state(state):
+    """A Mamba3State from the reference's ``(ssm, angle, prev_b, prev_x)`` (the angle with no
+    rounding error yet) or from a kernel's own five entries."""
+    if len(state) == 4:
+        state = (*state, torch.zeros_like(state[1]))
+    return Mamba3State(*state)
+
+
+def compared(rule, states):
+    """A kernel's state entries as the reference's: Mamba-3's angle as its pair carries it,
+    ``angle + angle_lo``, in float64."""
+    if rule != "mamba3":
+        return states
+    s = Mamba3State(*states)
+    return (s.ssm, s.angle64(), s.prev_b, s.prev_x)
+
+
+REFERENCE_STATE = ("ssm", "angle", "prev_b", "prev_x")
+
+
 def run_chunked(rule, d, c, state, reset):
     kw = dict(reset=reset, chunk_size=CHUNK)
     if rule == "ssd":
         y, h = ssd_chunked(**d, **c, state=state[0], **kw)
         return y, (h,)
     if rule == "mamba3":
-        y, s = mamba3_chunked(**d, **c, state=Mamba3State(*state), **kw)
+        y, s = mamba3_chunked(**d, **c, state=kernel_state(state), **kw)
         return y, tuple(s)
     kernel = gated_delta_rule_chunked if rule == "gated_deltanet" else gated_delta_rule2_chunked
     o, Sm = kernel(*d.values(), state=state[0], **kw)
@@ -174,7 +194,7 @@ def run_step(rule, d_t, c, state):
         y, h = ssd_step(**d_t, **c, state=state[0])
         return y, (h,)
     if rule == "mamba3":
-        y, s = mamba3_step(**d_t, **c, state=Mamba3State(*state))
+        y, s = mamba3_step(**d_t, **c, state=kernel_state(state))
         return y, tuple(s)
     kernel = gated_delta_rule_step if rule == "gated_deltanet" else gated_delta_rule2_step
     o, Sm = kernel(*d_t.values(), state[0])
@@ -205,8 +225,8 @@ def assert_matches(rule, got, ref, tol, what):
     y, states = got
     y_ref, states_ref = ref
     assert max_rel(y, y_ref) <= tol, (rule, what, "y", max_rel(y, y_ref))
-    names = Mamba3State._fields if rule == "mamba3" else ("state",)
-    for name, s, s_ref in zip(names, states, states_ref, strict=True):
+    names = REFERENCE_STATE if rule == "mamba3" else ("state",)
+    for name, s, s_ref in zip(names, compared(rule, states), states_ref, strict=True):
         err = angle_gap(s, s_ref) if name == "angle" else max_rel(s, s_ref)
         assert err <= tol, (rule, what, name, err)
 
@@ -351,8 +371,8 @@ def test_bf16_input_at_4096_steps(rule):
     y, s = run_chunked(rule, d, c, state, reset)
     y_loop, s_loop = run_step_loop(rule, d, c, state, reset)
     assert max_rel(y.float(), y_loop.float()) <= 1e-2
-    names = Mamba3State._fields if rule == "mamba3" else ("state",)
-    for name, a, b in zip(names, s, s_loop, strict=True):
+    names = REFERENCE_STATE if rule == "mamba3" else ("state",)
+    for name, a, b in zip(names, compared(rule, s), compared(rule, s_loop), strict=True):
         err = angle_gap(a, b.double()) if name == "angle" else max_rel(a, b.double())
         assert err <= 1e-4, (name, err)
 
@@ -372,6 +392,7 @@ def test_mamba3_float32_angle_does_not_drift_over_4096_steps():
         ("step", run_step_loop("mamba3", *f32, s32, None)),
     ):
         assert max_rel(y, y_ref) <= 1e-6, what
+        s = compared("mamba3", s)
         assert angle_gap(s[1], s_ref[1]) <= 3e-6, (what, angle_gap(s[1], s_ref[1]))
         assert max_rel(s[0], s_ref[0]) <= 2e-5, what
 
@@ -389,3 +410,22 @@ def test_mamba3_chunked_angle_is_one_float32_rounding_at_4096_steps():
     as64 = ({k: v.double() for k, v in z.items()} for z in (d, c))
     _, s64 = run_chunked("mamba3", *as64, tuple(x.double() for x in s32), None)
     assert angle_gap(s[1], s64[1]) * 2 * math.pi <= 1.3e-7
+    carried = compared("mamba3", s)[1]  # the pair holds the float64 angle itself
+    assert angle_gap(carried, s64[1]) * 2 * math.pi <= 1e-12
+
+
+def test_mamba3_step_carries_the_angle_without_a_rounding_per_step():
+    """The step keeps the angle as a float32 pair (``angle``, ``angle_lo``): over 4,096 float32
+    steps its carried frame stays with the chunked form's, ``ssm`` and ``prev_b`` to float32
+    accumulation (one float32 angle per step made a random walk of roundings: ~6e-6 here)."""
+    T = 4096
+    d, c, state = make_case("mamba3", T)
+    d = {k: v[:1].float() for k, v in d.items()}
+    c = {k: v.float() for k, v in c.items()}
+    s32 = tuple(s[:1].float() for s in state)
+    _, chunked = run_chunked("mamba3", d, c, s32, None)
+    _, looped = run_step_loop("mamba3", d, c, s32, None)
+    chunked, looped = Mamba3State(*chunked), Mamba3State(*looped)
+    assert angle_gap(chunked.angle64(), looped.angle64()) * 2 * math.pi <= 1e-9
+    assert max_rel(looped.ssm, chunked.ssm.double()) <= 2e-6
+    assert max_rel(looped.prev_b, chunked.prev_b.double()) <= 2e-6

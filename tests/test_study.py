@@ -70,6 +70,11 @@ def test_rerun_reuses_finished_work(study):
     steps = {p: sorted(x.name for x in (p / "checkpoints").iterdir()) for p in done}
     again = run_study(cfg)
     assert again["success"] == result["success"]
+    first, second = result["wall_time"], again["wall_time"]  # the wall time adds up
+    assert first["total_s"] == pytest.approx(first["this_invocation_s"], abs=0.5)
+    assert second["total_s"] == pytest.approx(
+        first["total_s"] + second["this_invocation_s"], abs=0.5
+    )
     for p in done:  # neither retrained nor re-evaluated
         assert (p / "eval" / "eval_info.json").stat().st_mtime_ns == stamps[p]
         assert sorted(x.name for x in (p / "checkpoints").iterdir()) == steps[p]

@@ -21,7 +21,10 @@
    verdict.
 
 Everything resumes: collection continues, a finished training run is reused, an unfinished one
-resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back.
+resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back. The
+wall time adds up over invocations: ``<out>/wall_s.json`` holds the seconds spent so far
+(rewritten after every stage), so ``table.json``'s ``wall_time.total_s`` of a resumed or
+re-run study is the whole study's, and ``this_invocation_s`` the last call's.
 
 ``layout_seed`` (default 0) gives each task a nominal scene and ``layout_jitter`` (default
 3 cm) a narrow distribution around it (see :class:`~recat_rl.envs.base.PandaTaskEnv`): every
@@ -264,6 +267,21 @@ def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, 
     )
 
 
+class _StudyClock:
+    """The study's wall time over invocations: the seconds of the earlier ones, read from
+    ``<out>/wall_s.json``, plus this one's; :meth:`save` writes the sum there (atomically)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path, self.start = out / "wall_s.json", time.perf_counter()
+        self.earlier = json.loads(self.path.read_text())["total_s"] if self.path.exists() else 0.0
+
+    def save(self) -> float:
+        total = self.earlier + time.perf_counter() - self.start
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.path, {"total_s": total})
+        return total
+
+
 def run_study(cfg: StudyConfig) -> dict[str, Any]:
     """Run the study (module docstring); returns what ``table.json`` holds."""
     for method in cfg.methods:
@@ -271,6 +289,7 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
+    clock = _StudyClock(out)
     start = time.perf_counter()
     times: dict[str, float] = {}
     per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.methods}
@@ -278,6 +297,7 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
         t0 = time.perf_counter()
         data = collect_demos(cfg, task)
         times[f"{task}/collect_s"] = time.perf_counter() - t0
+        clock.save()
         seeds = study_seeds(cfg, task)
         if set(seeds["demonstration"]) & set(seeds["evaluation"]):
             raise ValueError(
@@ -289,18 +309,21 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
         for method, seconds in _train_all(cfg, data, out / task).items():
             times[f"{task}/{method}/train_s"] = seconds
         times[f"{task}/train_wall_s"] = time.perf_counter() - t0
+        clock.save()
         for method in cfg.methods:
             run = out / task / method
             t0 = time.perf_counter()
             per_method[method].append(_evaluate(cfg, task, run, method))
             times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
+            clock.save()
     aggregated = {m: combine_tasks(blocks) for m, blocks in per_method.items()}
     per_instruction = instruction_table(aggregated)
     table = markdown_table(aggregated) + "\n\n" + summary_table(aggregated) + "\n"
     if per_instruction:
         table += "\n## Per instruction\n\n" + per_instruction + "\n"
     (out / "table.md").write_text(table)
-    times["total_s"] = time.perf_counter() - start  # the stages, the tables and the rest
+    times["this_invocation_s"] = time.perf_counter() - start  # stages, tables and the rest
+    times["total_s"] = clock.save()  # over every invocation of this study
     result = {
         "config": dataclasses.asdict(cfg),
         "success": {

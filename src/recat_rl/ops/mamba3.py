@@ -28,15 +28,15 @@ The chunked form is one scalar-decay scan (:mod:`recat_rl.ops.decay_scan`). With
 ``h_{-1} + (1 - lam_0) dt_0 x_{-1} B~_{-1}^T``. Before a reset ``s_t`` needs no mask: the scan
 never carries ``h'`` across the reset, and the step's own term cancels.
 
-The rates ``theta_t``, the increments ``dt_t theta_t`` and the cumulative angle are computed in float64 and reduced mod 2 pi before the rotation, so that the
-chunked angle is one float32 rounding off whatever the length (an unwrapped float32 cumsum
-drifts by 1e-4 rad at T=4096; float32 rates alone, a random walk of their roundings, 1e-5 rad at
-T=16,384). The step adds and reduces in float64 too and rounds once, when it stores the float32
-angle; those roundings are what remains: a random walk of about 2e-5 rad after 16,384 steps.
-It is a slow turn of the step's whole carried frame (``ssm``, ``prev_b`` and the angle
-together), which ``y`` sees only through its change over the memory's span (only relative angles
-reach ``y``): taken back to the unrotated frame, ``R(-phi)``, the chunked and step states agree
-to float32 rounding (3e-7 at T=16,384), the raw ones to the frame's 1e-5.
+The rates ``theta_t``, the increments ``dt_t theta_t`` and the cumulative angle are computed in
+float64 and reduced mod 2 pi before the rotation, so that the chunked angle is one float32
+rounding off whatever the length (an unwrapped float32 cumsum drifts by 1e-4 rad at T=4096;
+float32 rates alone, a random walk of their roundings, 1e-5 rad at T=16,384). The state carries
+the angle as a float32 pair, ``angle`` and its rounding error ``angle_lo`` (:func:`split_angle`),
+so the step adds in float64 from the exact angle and rounds only what it rotates with, as the
+chunked form does: with one float32 angle per step those roundings made a random walk of the
+carried frame (about 2e-5 rad after 16,384 steps, a 1.2e-5 gap between the chunked and step
+states, which ``y`` never saw: only relative angles reach it).
 
 The state and the angle are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
 (:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
@@ -75,15 +75,21 @@ TWO_PI = 2 * math.pi
 
 
 class Mamba3State(NamedTuple):
-    """``ssm [B,H,P,N]``, ``angle [B,H,S]``, ``prev_b [B,H,N]`` (rotated), ``prev_x [B,H,P]``.
+    """``ssm [B,H,P,N]``, ``angle [B,H,S]``, ``prev_b [B,H,N]`` (rotated), ``prev_x [B,H,P]``,
+    ``angle_lo [B,H,S]``.
 
-    The official module's ``(ssm_state, angle_dt_state, k_state, v_state)``, same layouts.
+    The official module's ``(ssm_state, angle_dt_state, k_state, v_state)``, same layouts, and
+    ``angle_lo``: the rounding error of the stored ``angle`` (``angle + angle_lo`` is the
+    cumulative angle to float64 precision, a double-float pair), so that a step carries the
+    angle without a float32 rounding per step and the state stays float32 (a float64 angle
+    would not run on every device).
     """
 
     ssm: torch.Tensor
     angle: torch.Tensor
     prev_b: torch.Tensor
     prev_x: torch.Tensor
+    angle_lo: torch.Tensor
 
     @classmethod
     def zeros(
@@ -96,7 +102,12 @@ class Mamba3State(NamedTuple):
             z(batch, heads, num_angles, **kw),
             z(batch, heads, d_state, **kw),
             z(batch, heads, head_dim, **kw),
+            z(batch, heads, num_angles, **kw),
         )
+
+    def angle64(self) -> torch.Tensor:
+        """The cumulative angle in float64: ``angle + angle_lo``."""
+        return self.angle.double() + self.angle_lo.double()
 
 
 def rotate_pairs(u: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -107,6 +118,13 @@ def rotate_pairs(u: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     cos, sin = angle.cos(), angle.sin()
     rotated = torch.stack([u1 * cos - u2 * sin, u1 * sin + u2 * cos], dim=-1).flatten(-2)
     return torch.cat([rotated, u[..., r:]], dim=-1)
+
+
+def split_angle(angle: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """A float64 ``angle`` as the pair ``(hi, lo)`` in ``dtype``: ``hi`` its rounding, ``lo`` the
+    rounding of what ``hi`` misses (``hi + lo`` is ``angle`` to about 1e-14 rad for float32)."""
+    hi = angle.to(dtype)
+    return hi, (angle - hi.double()).to(dtype)
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -137,7 +155,7 @@ def _check(x, dt, A, B, C, trap, angles, D, state, time_axis):
         if not isinstance(state, Mamba3State):
             raise ValueError(f"state: expected a Mamba3State, got {type(state).__name__}")
         b = dims[0]
-        shapes = ((b, H, P, N), (b, H, S), (b, H, N), (b, H, P))
+        shapes = ((b, H, P, N), (b, H, S), (b, H, N), (b, H, P), (b, H, S))
         for name, t, shape in zip(Mamba3State._fields, state, shapes, strict=True):
             check_shape(f"state.{name}", t, shape)
 
@@ -167,7 +185,7 @@ def mamba3_step(
     cd = compute_dtype(x, dt, A, B, C, trap, angles, *state)
     xs, dt, A, B, C, trap, angles = (t.to(cd) for t in (x, dt, A, B, C, trap, angles))
     inc = dt.double().unsqueeze(-1) * math.pi * angles.double().tanh()
-    angle = wrap_angle(state.angle.double() + inc).to(cd)  # one rounding per step
+    angle, angle_lo = split_angle(wrap_angle(state.angle64() + inc), cd)  # carried exactly
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     lam, alpha = torch.sigmoid(trap), (A * dt).exp()
     gamma, beta = lam * dt, (1 - lam) * dt * alpha
@@ -177,7 +195,7 @@ def mamba3_step(
     y = torch.linalg.vecdot(h, Ct.unsqueeze(-2))  # h C~
     if D is not None:
         y = y + xs * D.to(cd)[..., None]
-    return y.to(x.dtype), Mamba3State(h, angle, Bt, xs)
+    return y.to(x.dtype), Mamba3State(h, angle, Bt, xs, angle_lo)
 
 
 def _segment_cumsum(inc: torch.Tensor, init: torch.Tensor, reset: torch.Tensor | None):
@@ -236,7 +254,8 @@ def mamba3_chunked(
     theta = fin.inputs[-1]
 
     inc = dt.unsqueeze(-1).double() * theta
-    angle = wrap_angle(_segment_cumsum(inc, state.angle.double(), reset)).to(cd)
+    phi = wrap_angle(_segment_cumsum(inc, state.angle64(), reset))
+    angle = phi.to(cd)
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     ahead = (1 - lam[:, 1:]) * dt[:, 1:]  # (1 - lam_{t+1}) dt_{t+1}
     ahead = torch.cat([ahead, ahead.new_zeros(Bsz, 1, H)], dim=1)
@@ -255,5 +274,6 @@ def mamba3_chunked(
     y = y - (ahead * (C * B).sum(-1))[..., None] * xs
     if D is not None:
         y = y + xs * D.to(cd)[..., None]
-    y, *new = fin.finish(y, h, angle[:, -1], Bt[:, -1], xs[:, -1])
+    last, last_lo = split_angle(phi[:, -1], cd)
+    y, *new = fin.finish(y, h, last, Bt[:, -1], xs[:, -1], last_lo)
     return y.to(x.dtype), Mamba3State(*new)

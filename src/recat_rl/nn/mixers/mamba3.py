@@ -19,8 +19,9 @@ pairs of channels rotate (``rope_fraction = 0.5``: ``N/4`` pairs, the official d
 by ``pi tanh(.)`` in the kernel. ``backend`` picks the kernel (:mod:`recat_rl.ops.backends`;
 default: automatic, ``RECAT_RL_BACKEND``). No short conv, no output norm (the official defaults
 ``is_outproj_norm=False``, SISO). MIMO is not implemented.
-State: ``"ssm" [H, P, N]``, ``"angle" [H, S]``, ``"prev_b" [H, N]``, ``"prev_x" [H, P]``, all
-float32 (float64 for float64 input) whatever the input dtype.
+State: ``"ssm" [H, P, N]``, ``"angle" [H, S]``, ``"prev_b" [H, N]``, ``"prev_x" [H, P]``,
+``"angle_lo" [H, S]`` (the rounding error of ``angle``: see :class:`~recat_rl.ops.mamba3.
+Mamba3State`), all float32 (float64 for float64 input) whatever the input dtype.
 
 Examples:
     >>> import torch
@@ -47,7 +48,13 @@ from torch import nn
 from recat_rl.nn.mixers.base import Mixer, StateShapes
 from recat_rl.nn.mixers.mamba2 import head_multiples, init_dt_bias, inner_width
 from recat_rl.ops.backends import fast_kernel
-from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step, wrap_angle
+from recat_rl.ops.mamba3 import (
+    Mamba3State,
+    mamba3_chunked,
+    mamba3_step,
+    split_angle,
+    wrap_angle,
+)
 from recat_rl.ops.precision import compute_dtype
 
 BC_NORM_EPS = 1e-5  # the official module's B/C RMSNorm eps
@@ -138,6 +145,7 @@ class Mamba3(Mixer):
             "angle": ((H, S), None),
             "prev_b": ((H, N), None),
             "prev_x": ((H, P), None),
+            "angle_lo": ((H, S), None),
         }
 
     def _inputs(self, x: torch.Tensor):
@@ -199,7 +207,8 @@ class Mamba3(Mixer):
         dt = F.softplus(dd_dt.to(cd) + self.dt_bias.to(cd))
         A = -heavy_tail(dd_A.to(cd)).clamp(min=self.A_floor)
         inc = dt.double().unsqueeze(-1) * (math.pi * rates.double().tanh()).unsqueeze(-2)
-        angle = wrap_angle(state["angle"].double() + inc).to(cd)  # [n,H,S], one rounding
+        carried = state["angle"].double() + state["angle_lo"].double()
+        angle, angle_lo = split_angle(wrap_angle(carried + inc), cd)  # [n,H,S]
         cos, sin = angle.cos().unsqueeze(1), angle.sin().unsqueeze(1)
         u1, u2 = BC[..., 0 : 2 * S : 2], BC[..., 1 : 2 * S : 2]
         turned = torch.stack([u1 * cos - u2 * sin, u1 * sin + u2 * cos], -1).flatten(-2)
@@ -211,4 +220,5 @@ class Mamba3(Mixer):
         h = torch.addcmul(h, ((lam * dt).unsqueeze(-1) * xs).unsqueeze(-1), Bt.unsqueeze(-2))
         y = torch.linalg.vecdot(h, Ct.unsqueeze(-2))  # h C~ (a batched matvec is slower)
         y = torch.addcmul(y, xs, self.D.to(cd).unsqueeze(-1)).to(x.dtype)
-        return self._out(y, z), {"ssm": h, "angle": angle, "prev_b": Bt, "prev_x": xs}
+        new = {"ssm": h, "angle": angle, "prev_b": Bt, "prev_x": xs, "angle_lo": angle_lo}
+        return self._out(y, z), new

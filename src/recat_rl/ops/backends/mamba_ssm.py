@@ -9,8 +9,9 @@ as ``seq_idx``, whose episode 0 owns the initial state exactly as our ``segment_
 ``mamba3_siso_step``; their inputs are ours (pre-activation ``trap`` and ``angles``, ``A dt``
 and ``dt`` as ``[B, H, T]``), ``B, C`` come with their bias added so the kernels' biases are
 zero, and the states ``(angle, ssm, k, v)`` are our :class:`~recat_rl.ops.mamba3.Mamba3State`
-fields in the same layouts. The Mamba-3 kernel computes ``Q, K, V`` in bf16 whatever their
-dtype. States are returned in float32.
+fields in the same layouts (the kernels take the float32 ``angle`` and carry no rounding error:
+``angle_lo`` goes in unused and comes back zero). The Mamba-3 kernel computes ``Q, K, V`` in
+bf16 whatever their dtype. States are returned in float32.
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def mamba3_chunked(x, dt, A, B, C, trap, angles, *, D=None, state=None, reset=No
         y, *final = out
         y, final = vl.unpack(y), [vl.final(s) for s in final]
     angle, ssm, k, v = (s.float() for s in final)
-    y, *new = fin.finish(y, ssm, angle, k, v)
+    y, *new = fin.finish(y, ssm, angle, k, v, torch.zeros_like(angle))
     return y.to(x.dtype), Mamba3State(*new)
 
 
@@ -113,4 +114,5 @@ def mamba3_step(x, dt, A, B, C, trap, angles, state, *, D=None):
         C, B, x, (A * dt).float(), dt.float(), trap, zero_bias, zero_bias, angles, D=D, Z=None,
         Input_States=(state.angle.float(), state.ssm.float(), state.prev_b, state.prev_x),
     )  # fmt: skip
-    return y.to(x.dtype), Mamba3State(ssm.float(), angle.float(), k.float(), v.float())
+    angle = angle.float()
+    return y.to(x.dtype), Mamba3State(ssm.float(), angle, k.float(), v.float(), 0 * angle)
