@@ -31,11 +31,12 @@ import json
 import math
 
 import torch
+from tensordict import TensorDict
 
 from _common import RESULTS, write_results
 from recat_rl.nn import MIXERS, build_mixer, count_parameters, mixer_class
 from recat_rl.nn.mixers.selfcheck import median_time, rule_backends, step_loop
-from recat_rl.ops.mamba3 import rotate_pairs
+from recat_rl.ops.mamba3 import Mamba3State, mamba3_chunked, mamba3_step, rotate_pairs
 
 D_MODEL = 256
 LONG_T = 16_384
@@ -87,6 +88,30 @@ def state_errors(s, ref) -> dict[str, float]:
     return errors
 
 
+def mamba3_same_inputs(mixer, x: torch.Tensor) -> dict:
+    """Mamba-3's kernel alone over ``x``'s steps: :func:`~recat_rl.ops.mamba3.mamba3_chunked`
+    against a loop of :func:`~recat_rl.ops.mamba3.mamba3_step` on the same float32 inputs (the
+    layer's, projected once), so that the input projection's rounding, which differs between a
+    ``[T, D]`` and a ``[1, D]`` product and which the cumulative angle sums up, is left out."""
+    _, kin = mixer._inputs(x)
+    y_c, s_c = mamba3_chunked(**kin, D=mixer.D)
+    batch, heads = s_c.prev_x.shape[:2]
+    state = Mamba3State.zeros(batch, heads, mixer.head_dim, mixer.d_state, mixer.num_rope_angles)
+    ys = []
+    for t in range(x.shape[1]):
+        y_t, state = mamba3_step(**{k: v[:, t] for k, v in kin.items()}, state=state, D=mixer.D)
+        ys.append(y_t)
+    as_td = [dict(s._asdict()) for s in (s_c, state)]
+    unrotated = [derotated(s) for s in as_td]
+    return dict(
+        chunked_vs_step=max_rel(y_c, torch.stack(ys, 1)),
+        state_chunked_vs_step=state_errors(TensorDict(as_td[0]), TensorDict(as_td[1])),
+        state_unrotated_chunked_vs_step={
+            k: max_rel(unrotated[0][k], unrotated[1][k]) for k in unrotated[0]
+        },
+    )
+
+
 @torch.inference_mode()
 def long_sequence_accuracy(rule: str, T: int) -> dict:
     """Chunked vs step (float32) and both vs float64 chunked, over ``T`` steps of one row."""
@@ -115,6 +140,8 @@ def long_sequence_accuracy(rule: str, T: int) -> dict:
                 k: max_rel(unrotated[1][k], unrotated[2][k]) for k in unrotated[0]
             },
         )
+    if rule == "mamba3":  # the kernel alone: chunked and step on the very same float32 inputs
+        frame["same_inputs"] = mamba3_same_inputs(mixer.float(), x)
     return dict(
         rule=rule,
         T=T,
