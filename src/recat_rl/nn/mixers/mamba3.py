@@ -195,7 +195,7 @@ class Mamba3(Mixer):
             return self._out(y, z), s._asdict()
         n, H, P, N, S = x.shape[0], self.n_heads, self.head_dim, self.d_state, self.num_rope_angles
         ssm = state["ssm"]
-        cd = ssm.dtype  # the state's float32 (float64) compute dtype, as mamba3_step's
+        cd = compute_dtype(x, ssm)  # float32 (float64 for float64 input), as mamba3_step's
         z, xs, BC, dd_dt, dd_A, trap, rates = torch.split(
             self.in_proj(x), [self.d_inner, self.d_inner, 2 * N, H, H, H, S], -1
         )
