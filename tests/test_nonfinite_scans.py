@@ -108,3 +108,19 @@ def test_mamba3_layer_with_a_bad_step(value):
     torch.testing.assert_close(y[1], y_clean[1])
     for key in s_clean.keys():
         torch.testing.assert_close(s[key], s_clean[key])
+
+
+def test_chunked_scan_compiles_to_one_graph():
+    """The finite fast path (an ``any()`` and a branch) stays out of ``torch.compile``'s trace:
+    the chunked scan is one graph (``fullgraph=True`` raises on a break) and gives the eager
+    result."""
+    from recat_rl.ops.decay_scan import decay_scan_chunked
+
+    torch._dynamo.reset()
+    q, k, v = torch.randn(2, 9, 3, 4), torch.randn(2, 9, 3, 4), torch.randn(2, 9, 3, 5)
+    log_a = -torch.rand(2, 9, 3)
+    compiled = torch.compile(decay_scan_chunked, fullgraph=True, backend="eager")
+    y, h = compiled(q, k, v, log_a, chunk_size=4)
+    y_eager, h_eager = decay_scan_chunked(q, k, v, log_a, chunk_size=4)
+    torch.testing.assert_close(y, y_eager)
+    torch.testing.assert_close(h, h_eager)

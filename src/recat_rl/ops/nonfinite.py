@@ -18,8 +18,9 @@ non-finite ``q`` only spoils its own step): the chunked form never hides a non-f
 A ``-inf`` log decay counts as non-finite.
 
 :class:`FiniteInputs` does the three for a kernel; when every input and state is finite (one
-``any()`` per call, a device sync on GPU; not under ``torch.func`` transforms, which allow no
-data-dependent branch) it passes them through untouched and adds nothing to the autograd graph.
+``any()`` per call, a device sync on GPU; not under ``torch.compile`` or ``torch.func``
+transforms, where a data-dependent branch would break the graph or fail) it passes them
+through untouched and adds nothing to the autograd graph.
 
 Examples:
     >>> import torch
@@ -124,7 +125,8 @@ class FiniteInputs:
     ) -> None:
         self.bad, self.reset = bad_steps(*inputs), reset
         self.state_bad = None if states is None else bad_state(*states)
-        self.clean = not _under_functorch(self.bad) and not bool(
+        traced = torch.compiler.is_compiling() or _under_functorch(self.bad)
+        self.clean = not traced and not bool(
             self.bad.any() or (states is not None and self.state_bad.any())
         )
         if self.clean:  # the common case: no masking ops on the autograd graph
