@@ -35,8 +35,10 @@ float32 rates alone, a random walk of their roundings, 1e-5 rad at T=16,384). Th
 the angle as a float32 pair, ``angle`` and its rounding error ``angle_lo`` (:func:`split_angle`),
 so the step adds in float64 from the exact angle and rounds only what it rotates with, as the
 chunked form does: with one float32 angle per step those roundings made a random walk of the
-carried frame (about 2e-5 rad after 16,384 steps, a 1.2e-5 gap between the chunked and step
-states, which ``y`` never saw: only relative angles reach it).
+carried frame (5e-6 rad after 4,096 steps), which ``y`` never saw (only relative angles reach
+it) but the raw states did. On the same inputs chunked and step now carry the same angle to
+about 1e-12 rad; a layer's two forms still differ by what its input projections round
+differently, which the angle sums (``benchmarks/memory_rules.py``).
 
 The state and the angle are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
 (:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
