@@ -41,7 +41,10 @@ about 1e-12 rad; a layer's two forms still differ by what its input projections 
 differently, which the angle sums (``benchmarks/memory_rules.py``).
 
 The state and the angle are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
-(:mod:`recat_rl.ops.precision`); non-finite inputs as in :mod:`recat_rl.ops.nonfinite`.
+(:mod:`recat_rl.ops.precision`); ``dt`` and ``angles`` may come in float64 with the rest in
+float32: they then give the cumulative angle their precision and set no other dtype (the
+layer computes them so, :class:`~recat_rl.nn.mixers.mamba3.Mamba3`). Non-finite inputs as in
+:mod:`recat_rl.ops.nonfinite`.
 
 Examples:
     >>> import torch
@@ -184,9 +187,9 @@ def mamba3_step(
     fast = fast_kernel("mamba3", "step", backend, x)
     if fast is not None:
         return fast(x, dt, A, B, C, trap, angles, state, D=D)
-    cd = compute_dtype(x, dt, A, B, C, trap, angles, *state)
-    xs, dt, A, B, C, trap, angles = (t.to(cd) for t in (x, dt, A, B, C, trap, angles))
+    cd = compute_dtype(x, A, B, C, trap, *state)  # dt, angles: the angle's precision only
     inc = dt.double().unsqueeze(-1) * math.pi * angles.double().tanh()
+    xs, dt, A, B, C, trap = (t.to(cd) for t in (x, dt, A, B, C, trap))
     angle, angle_lo = split_angle(wrap_angle(state.angle64() + inc), cd)  # carried exactly
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)
     lam, alpha = torch.sigmoid(trap), (A * dt).exp()
@@ -244,7 +247,7 @@ def mamba3_chunked(
     if fast is not None:
         kw = dict(D=D, state=state, reset=reset, chunk_size=chunk_size)
         return fast(x, dt, A, B, C, trap, angles, **kw)
-    cd = compute_dtype(x, dt, A, B, C, trap, angles, *(() if state is None else state))
+    cd = compute_dtype(x, A, B, C, trap, *(() if state is None else state))
     # gates first: a saturated pre-activation (+-inf) is a valid input, NaN is not
     lam, theta = torch.sigmoid(trap.to(cd)), math.pi * angles.double().tanh()
     fin = FiniteInputs((x, dt, A, B, C, lam, theta), state, reset)
@@ -252,10 +255,9 @@ def mamba3_chunked(
         state = Mamba3State.zeros(Bsz, H, P, N, S, dtype=cd, device=x.device)
     else:
         state = Mamba3State(*(s.to(cd) for s in fin.states))
+    inc = fin.inputs[1].double().unsqueeze(-1) * fin.inputs[-1]  # dt theta, from dt as given
     xs, dt, A, B, C, lam = (t.to(cd) for t in fin.inputs[:-1])
-    theta = fin.inputs[-1]
 
-    inc = dt.unsqueeze(-1).double() * theta
     phi = wrap_angle(_segment_cumsum(inc, state.angle64(), reset))
     angle = phi.to(cd)
     Bt, Ct = rotate_pairs(B, angle), rotate_pairs(C, angle)

@@ -6,7 +6,7 @@ norm on the output) is not kept: nothing depends on it, and two forms under one 
 results ambiguous. Layer, for ``H = d_inner / head_dim`` heads and ``S = num_rope_angles``::
 
     in_proj(x) -> [z, x, B, C, dd_dt, dd_A, trap, angles]    (d_inner, d_inner, N, N, H, H, H, S)
-    dt = softplus(dd_dt + dt_bias)
+    dt = softplus(dd_dt + dt_bias)                          (dd_dt and angles projected in float64)
     A  = -max(heavy_tail(dd_A), A_floor),  heavy_tail(u) = 1 + u (u >= 0), 1 / (1 - u) (u < 0)
     B  = RMSNorm(B) + B_bias,  C = RMSNorm(C) + C_bias      (eps 1e-5; B, C shared by the heads,
                                                               biases per head, initialised to 1)
@@ -148,18 +148,38 @@ class Mamba3(Mixer):
             "angle_lo": ((H, S), None),
         }
 
+    def _angle_inputs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``dt`` and the rotation rates' pre-activations, projected in float64 (autocast off).
+
+        The cumulative angle sums ``dt theta`` over the whole episode, so the float32 rounding
+        of their projection, which differs between the chunked form's ``[T, D]`` product and
+        the step's ``[1, D]`` products, would add up to a different angle in the two forms
+        (1e-5 rad after 16,384 steps); in float64 they agree to 1e-12."""
+        H, S = self.n_heads, self.num_rope_angles
+        start = (
+            2 * self.d_inner + 2 * self.d_state
+        )  # in_proj: [z, x, B, C, dd_dt, dd_A, trap, angles]
+        rows = torch.cat([self.in_proj.weight[start : start + H], self.in_proj.weight[-S:]])
+        bias = self.in_proj.bias
+        if bias is not None:
+            bias = torch.cat([bias[start : start + H], bias[-S:]]).double()
+        with torch.autocast(x.device.type, enabled=False):
+            dd_dt, rates = F.linear(x.double(), rows.double(), bias).split([H, S], -1)
+        return F.softplus(dd_dt + self.dt_bias.double()), rates
+
     def _inputs(self, x: torch.Tensor):
-        z, xs, B, C, dd_dt, dd_A, trap, angles = torch.split(self.in_proj(x), self._sizes, -1)
+        z, xs, B, C, _, dd_A, trap, _ = torch.split(self.in_proj(x), self._sizes, -1)
         lead, H, ct = x.shape[:-1], self.n_heads, compute_dtype(x)
+        dt, angles = self._angle_inputs(x)
         kernel_in = dict(
             x=xs.reshape(*lead, H, self.head_dim),
-            dt=F.softplus(dd_dt.to(ct) + self.dt_bias.to(ct)),
+            dt=dt,
             A=-heavy_tail(dd_A.to(ct)).clamp(min=self.A_floor),
             B=self.B_norm(B).unsqueeze(-2) + self.B_bias,  # [.., H, N]
             C=self.C_norm(C).unsqueeze(-2) + self.C_bias,
             trap=trap,
             angles=angles.unsqueeze(-2).expand(*lead, H, self.num_rope_angles),
-        )
+        )  # dt and angles float64: they set the angle's precision only (ops.mamba3)
         return z, kernel_in
 
     def _out(self, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -196,17 +216,18 @@ class Mamba3(Mixer):
         n, H, P, N, S = x.shape[0], self.n_heads, self.head_dim, self.d_state, self.num_rope_angles
         ssm = state["ssm"]
         cd = compute_dtype(x, ssm)  # float32 (float64 for float64 input), as mamba3_step's
-        z, xs, BC, dd_dt, dd_A, trap, rates = torch.split(
+        z, xs, BC, _, dd_A, trap, _ = torch.split(
             self.in_proj(x), [self.d_inner, self.d_inner, 2 * N, H, H, H, S], -1
         )
+        dt64, rates = self._angle_inputs(x)
         BC = F.rms_norm(BC.view(n, 2, 1, N), (N,), eps=BC_NORM_EPS)
         weight = torch.stack([self.B_norm.weight, self.C_norm.weight]).unsqueeze(1)  # [2,1,N]
         bias = torch.stack([self.B_bias, self.C_bias])  # [2,H,N]
         BC = torch.addcmul(bias, BC, weight).to(cd)  # [n,2,H,N]
         xs, trap = xs.to(cd).view(n, H, P), trap.to(cd)
-        dt = F.softplus(dd_dt.to(cd) + self.dt_bias.to(cd))
+        dt = dt64.to(cd)
         A = -heavy_tail(dd_A.to(cd)).clamp(min=self.A_floor)
-        inc = dt.double().unsqueeze(-1) * (math.pi * rates.double().tanh()).unsqueeze(-2)
+        inc = dt64.unsqueeze(-1) * (math.pi * rates.tanh()).unsqueeze(-2)
         carried = state["angle"].double() + state["angle_lo"].double()
         angle, angle_lo = split_angle(wrap_angle(carried + inc), cd)  # [n,H,S]
         cos, sin = angle.cos().unsqueeze(1), angle.sin().unsqueeze(1)

@@ -80,7 +80,7 @@ def mamba3_chunked(x, dt, A, B, C, trap, angles, *, D=None, state=None, reset=No
     s0 = fin.states or Mamba3State.zeros(Bsz, H, P, N, S, dtype=torch.float32, device=x.device)
     s0 = (s0[1], s0[0], s0[2], s0[3])  # the kernel's order: angle, ssm, k, v
     zero_bias = torch.zeros(H, N, dtype=torch.float32, device=x.device)
-    seq = dict(Q=C_, K=B_, V=x_, Angles=angles_)
+    seq = dict(Q=C_, K=B_, V=x_, Angles=angles_.float())
     per_head = dict(ADT=(A_ * dt_).float(), DT=dt_.float(), Trap=trap_)
     kw = dict(Q_bias=zero_bias, K_bias=zero_bias, D=D, Z=None, chunk_size=chunk_size)
     if reset is None:
@@ -111,7 +111,7 @@ def mamba3_step(x, dt, A, B, C, trap, angles, state, *, D=None):
     H, N = B.shape[1:]
     zero_bias = torch.zeros(H, N, dtype=torch.float32, device=x.device)
     y, (angle, ssm, k, v) = mamba3_siso_step(
-        C, B, x, (A * dt).float(), dt.float(), trap, zero_bias, zero_bias, angles, D=D, Z=None,
+        C, B, x, (A * dt).float(), dt.float(), trap, zero_bias, zero_bias, angles.float(), D=D, Z=None,
         Input_States=(state.angle.float(), state.ssm.float(), state.prev_b, state.prev_x),
     )  # fmt: skip
     angle = angle.float()
