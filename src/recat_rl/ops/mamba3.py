@@ -37,8 +37,9 @@ so the step adds in float64 from the exact angle and rounds only what it rotates
 chunked form does: with one float32 angle per step those roundings made a random walk of the
 carried frame (5e-6 rad after 4,096 steps), which ``y`` never saw (only relative angles reach
 it) but the raw states did. On the same inputs chunked and step now carry the same angle to
-about 1e-12 rad; a layer's two forms still differ by what its input projections round
-differently, which the angle sums (``benchmarks/memory_rules.py``).
+about 1e-12 rad. For the same reason the layer projects ``dt`` and ``angles`` in float64 (its
+two forms' float32 products round differently, and the angle would sum that), which this
+kernel accepts (below).
 
 The state and the angle are float32 (float64 for float64 input), ``y`` in the dtype of ``x``
 (:mod:`recat_rl.ops.precision`); ``dt`` and ``angles`` may come in float64 with the rest in
