@@ -397,15 +397,18 @@ def test_mamba3_float32_angle_does_not_drift_over_4096_steps():
         assert max_rel(s[0], s_ref[0]) <= 2e-5, what
 
 
+def mamba3_float32_row(T):
+    """One row of the Mamba-3 case over ``T`` steps in float32: inputs, constants, state."""
+    d, c, state = make_case("mamba3", T)
+    f32 = {k: v[:1].float() for k, v in d.items()}, {k: v.float() for k, v in c.items()}
+    return *f32, tuple(s[:1].float() for s in state)
+
+
 def test_mamba3_chunked_angle_is_one_float32_rounding_at_4096_steps():
     """On float32 inputs the chunked angle is the float64 angle of the same inputs rounded once
     (half an ulp at pi: 1.2e-7 rad): rates, increments and sum are float64. Float32 rates
     (``pi tanh(angles)`` rounded at every step) put it ~1e-6 rad off here, 1e-5 at T=16,384."""
-    T = 4096
-    d, c, state = make_case("mamba3", T)
-    d = {k: v[:1].float() for k, v in d.items()}
-    c = {k: v.float() for k, v in c.items()}
-    s32 = tuple(s[:1].float() for s in state)
+    d, c, s32 = mamba3_float32_row(4096)
     _, s = run_chunked("mamba3", d, c, s32, None)
     as64 = ({k: v.double() for k, v in z.items()} for z in (d, c))
     _, s64 = run_chunked("mamba3", *as64, tuple(x.double() for x in s32), None)
@@ -417,12 +420,8 @@ def test_mamba3_chunked_angle_is_one_float32_rounding_at_4096_steps():
 def test_mamba3_step_carries_the_angle_without_a_rounding_per_step():
     """The step keeps the angle as a float32 pair (``angle``, ``angle_lo``): over 4,096 float32
     steps its carried frame stays with the chunked form's, ``ssm`` and ``prev_b`` to float32
-    accumulation (one float32 angle per step made a random walk of roundings: ~6e-6 here)."""
-    T = 4096
-    d, c, state = make_case("mamba3", T)
-    d = {k: v[:1].float() for k, v in d.items()}
-    c = {k: v.float() for k, v in c.items()}
-    s32 = tuple(s[:1].float() for s in state)
+    accumulation (one float32 angle per step made a random walk of roundings: ~5e-6 rad here)."""
+    d, c, s32 = mamba3_float32_row(4096)
     _, chunked = run_chunked("mamba3", d, c, s32, None)
     _, looped = run_step_loop("mamba3", d, c, s32, None)
     chunked, looped = Mamba3State(*chunked), Mamba3State(*looped)

@@ -40,7 +40,10 @@ def _alive(pid: int) -> bool:
         return f.read().split(")")[-1].split()[0] != "Z"
 
 
-@pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
+@pytest.mark.skipif(
+    sys.platform != "linux",
+    reason="needs Linux: prctl(PR_SET_PDEATHSIG) is a Linux-only system call",
+)
 @pytest.mark.parametrize("start_method", ["spawn", "fork"])
 def test_a_killed_parent_takes_its_workers_with_it(tmp_path, start_method):
     script, pid_file = tmp_path / "parent.py", tmp_path / "worker.pid"

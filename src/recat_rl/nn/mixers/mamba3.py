@@ -156,15 +156,11 @@ class Mamba3(Mixer):
         the step's ``[1, D]`` products, would add up to a different angle in the two forms
         (1e-5 rad after 16,384 steps); in float64 they agree to 1e-12."""
         H, S = self.n_heads, self.num_rope_angles
-        start = (
-            2 * self.d_inner + 2 * self.d_state
-        )  # in_proj: [z, x, B, C, dd_dt, dd_A, trap, angles]
-        rows = torch.cat([self.in_proj.weight[start : start + H], self.in_proj.weight[-S:]])
-        bias = self.in_proj.bias
-        if bias is not None:
-            bias = torch.cat([bias[start : start + H], bias[-S:]]).double()
+        start = 2 * self.d_inner + 2 * self.d_state  # in_proj's tail: dd_dt, dd_A, trap, angles
+        bias = None if self.in_proj.bias is None else self.in_proj.bias[start:].double()
         with torch.autocast(x.device.type, enabled=False):
-            dd_dt, rates = F.linear(x.double(), rows.double(), bias).split([H, S], -1)
+            tail = F.linear(x.double(), self.in_proj.weight[start:].double(), bias)
+        dd_dt, _, _, rates = tail.split([H, H, H, S], -1)
         return F.softplus(dd_dt + self.dt_bias.double()), rates
 
     def _inputs(self, x: torch.Tensor):
