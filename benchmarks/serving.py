@@ -17,9 +17,12 @@ state); every loop is bounded (``--steps`` per client).
   cancels the load drift between the two measurements on a shared machine. Target: p50
   overhead <= 2 ms at 1 client.
 * **Throughput** at 16 clients: steps per second over all sessions, on a server that batches
-  (``--max-batch 16``) and on one that serves one step at a time (``--max-batch 1``), the
-  second started after the first has stopped. Target: ratio >= 4. For scale, the in-process
-  ratio ``16 * p50(batch 1) / p50(batch 16)`` is what batching alone can give on the machine.
+  (``--max-batch 16``) and on one that serves one step at a time (``--max-batch 1``), both
+  running (an idle server takes no CPU). The two alternate for ``--rounds`` rounds and the
+  ratio is taken per round, so that a change of the machine's speed between them (a shared VM's
+  speed moved 1.5x within minutes) does not enter it; the median round is reported, with every
+  round. Target: ratio >= 4. For scale, the in-process ratio ``16 * p50(batch 1) / p50(batch
+  16)`` is what batching alone can give on the machine.
 * **Isolation**: 16 clients with different instructions and observation streams run an episode
   concurrently (batched), then each alone on the same server; the largest absolute difference
   of any action. Target: <= 1e-5 for every session.
@@ -191,7 +194,10 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=4, help="first steps left out of latency")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (server and peer)")
     parser.add_argument("--isolation-steps", type=int, default=12)
+    parser.add_argument("--rounds", type=int, default=3, help="throughput rounds (odd: a median)")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error(f"--rounds: expected an int >= 1, got {args.rounds}")
     torch.set_num_threads(args.threads)
     load_before = os.getloadavg()
     folder = make_checkpoint(tempfile.mkdtemp(prefix="serving-bench-"))
@@ -222,27 +228,37 @@ def main() -> None:
                 "paired_overhead_p99_ms": pct(paired, 99),
                 "mean_batch": float(np.mean(batches)),
             }
-            if n == 16:
-                throughput["batched_steps_per_s"] = served["steps_per_s"]
-                throughput["batched_mean_batch"] = float(np.mean(batches))
         concurrent = run_clients(server.url, 16, args.isolation_steps, seed0=1000)
         alone = [
             run_clients(server.url, 1, args.isolation_steps, seed0=1000 + i)["clients"][0]
             for i in range(16)
         ]
+        single = Server(folder, args.threads, "--max-batch", "1")
+        try:
+            rounds = []
+            for _ in range(args.rounds):
+                batched = run_clients(server.url, 16, args.steps)
+                one = run_clients(single.url, 16, args.steps)
+                rounds.append(
+                    {
+                        "batched_steps_per_s": batched["steps_per_s"],
+                        "batched_mean_batch": float(
+                            np.mean([b for c in batched["clients"] for b in c["batch"]])
+                        ),
+                        "one_at_a_time_steps_per_s": one["steps_per_s"],
+                        "ratio": batched["steps_per_s"] / one["steps_per_s"],
+                    }
+                )
+        finally:
+            single.stop()
     finally:
         server.stop()
     diffs = [
         float(np.abs(c["actions"] - a["actions"]).max())
         for c, a in zip(concurrent["clients"], alone, strict=True)
     ]
-    single = Server(folder, args.threads, "--max-batch", "1")
-    try:
-        one_at_a_time = run_clients(single.url, 16, args.steps)
-    finally:
-        single.stop()
-    throughput["one_at_a_time_steps_per_s"] = one_at_a_time["steps_per_s"]
-    throughput["ratio"] = throughput["batched_steps_per_s"] / one_at_a_time["steps_per_s"]
+    median = sorted(rounds, key=lambda r: r["ratio"])[len(rounds) // 2]
+    throughput |= median | {"rounds": rounds}
     # the most batching can give on this machine: 16 in-process batch-1 steps vs one batch-16 step
     throughput["in_process_ratio"] = (
         16 * latency[1]["in_process_p50_ms"] / latency[16]["in_process_p50_ms"]
@@ -290,11 +306,12 @@ def main() -> None:
             f"{row['paired_overhead_p50_ms']:>11.2f} {row['paired_overhead_p99_ms']:>6.2f} "
             f"{row['mean_batch']:>5.1f}"
         )
+    per_round = ", ".join(f"{r['ratio']:.2f}" for r in rounds)
     print(
         f"throughput at 16 clients: batched {throughput['batched_steps_per_s']:.1f} steps/s, "
         f"one at a time {throughput['one_at_a_time_steps_per_s']:.1f} steps/s, "
-        f"ratio {throughput['ratio']:.2f}x (target >= 4; in process, batch 16 vs 16 x batch 1: "
-        f"{throughput['in_process_ratio']:.2f}x)"
+        f"ratio {throughput['ratio']:.2f}x (median of rounds {per_round}; target >= 4; in "
+        f"process, batch 16 vs 16 x batch 1: {throughput['in_process_ratio']:.2f}x)"
     )
     print(f"isolation: max |batched - alone| = {max(diffs):.2e} over 16 sessions (target <= 1e-5)")
     print(f"targets met: {targets}")

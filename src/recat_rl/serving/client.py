@@ -121,6 +121,7 @@ class PolicyClient:
                 additional_headers=headers,
                 open_timeout=self.timeout_s,
                 max_size=protocol.MAX_MESSAGE_BYTES,
+                compression=protocol.COMPRESSION,
                 legacy=True,  # a connection held across calls, closed by close()
             )
         except InvalidStatus as err:

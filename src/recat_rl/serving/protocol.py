@@ -1,6 +1,6 @@
 """The wire format of ``recat-rl serve``: msgpack messages, numpy arrays as binary.
 
-Every message is one binary websocket frame holding one msgpack map with a ``"type"`` field.
+Every message is one binary, uncompressed websocket frame holding one msgpack map with a ``"type"`` field.
 A numpy array travels as the msgpack extension type :data:`ARRAY_EXT` whose payload is itself
 msgpack: ``[dtype, shape, data]`` (``dtype`` a numpy dtype string such as ``"|u1"`` or
 ``"<f4"``, ``shape`` a list of ints, ``data`` the C-ordered bytes). Only the dtypes of
@@ -52,6 +52,10 @@ DTYPES = frozenset(
 MESSAGE_TYPES = ("reset", "step", "close")
 MAX_MESSAGE_BYTES = 16 * 2**20
 """the largest frame either side accepts"""
+COMPRESSION = None
+"""websocket compression on both sides: none. A step carries about 25 kB of camera frames;
+per-message deflate of them and of the reply made a localhost round trip 1.3 ms instead of
+0.3 ms, more than sending the bytes uncompressed costs on a robot's network"""
 TOKEN_ENV = "RECAT_RL_SERVE_TOKEN"
 """environment variable read for the token when none is given (server and client)"""
 

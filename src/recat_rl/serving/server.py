@@ -240,6 +240,7 @@ class PolicyServer:
                 self.port,
                 process_request=self._admit,
                 max_size=protocol.MAX_MESSAGE_BYTES,
+                compression=protocol.COMPRESSION,
             ) as server,
         ):
             expiry = asyncio.create_task(self._expire())
