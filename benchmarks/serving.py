@@ -27,8 +27,9 @@ state); every loop is bounded (``--steps`` per client).
   concurrently (batched), then each alone on the same server; the largest absolute difference
   of any action. Target: <= 1e-5 for every session.
 
-Both the servers and the in-process peer use ``--threads`` torch threads; the load average is
-recorded (the machine may be shared).
+Everything is measured once per ``--threads`` value (torch threads of the servers and of the
+in-process peer; default 1 and torch's default, the latter being what ``recat-rl serve`` runs
+with); the load average is recorded (the machine may be shared).
 
     python benchmarks/serving.py                  # -> benchmarks/results/serving.json
     python benchmarks/serving.py --steps 40 --threads 2
@@ -188,23 +189,11 @@ def pct(values, q: float) -> float:
     return float(np.percentile(values, q))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=60, help="steps per client per run")
-    parser.add_argument("--warmup", type=int, default=4, help="first steps left out of latency")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (server and peer)")
-    parser.add_argument("--isolation-steps", type=int, default=12)
-    parser.add_argument("--rounds", type=int, default=3, help="throughput rounds (odd: a median)")
-    args = parser.parse_args()
-    if args.rounds < 1:
-        parser.error(f"--rounds: expected an int >= 1, got {args.rounds}")
-    torch.set_num_threads(args.threads)
-    load_before = os.getloadavg()
-    folder = make_checkpoint(tempfile.mkdtemp(prefix="serving-bench-"))
-    policy = load_policy(folder)
-
+def measure(folder: str, policy, threads: int, args) -> dict:
+    """Latency, isolation and throughput with ``threads`` torch threads (module docstring)."""
+    torch.set_num_threads(threads)
     latency, throughput = {}, {}
-    server = Server(folder, args.threads, "--max-batch", "16", "--max-wait-ms", "5")
+    server = Server(folder, threads, "--max-batch", "16", "--max-wait-ms", "5")
     try:
         for n in CLIENTS:
             peer = in_process_ms(policy, n, args.steps, args.warmup)
@@ -233,7 +222,7 @@ def main() -> None:
             run_clients(server.url, 1, args.isolation_steps, seed0=1000 + i)["clients"][0]
             for i in range(16)
         ]
-        single = Server(folder, args.threads, "--max-batch", "1")
+        single = Server(folder, threads, "--max-batch", "1")
         try:
             rounds = []
             for _ in range(args.rounds):
@@ -257,27 +246,13 @@ def main() -> None:
         float(np.abs(c["actions"] - a["actions"]).max())
         for c, a in zip(concurrent["clients"], alone, strict=True)
     ]
-    median = sorted(rounds, key=lambda r: r["ratio"])[len(rounds) // 2]
-    throughput |= median | {"rounds": rounds}
+    throughput |= sorted(rounds, key=lambda r: r["ratio"])[len(rounds) // 2]  # the median
+    throughput["rounds"] = rounds
     # the most batching can give on this machine: 16 in-process batch-1 steps vs one batch-16 step
     throughput["in_process_ratio"] = (
         16 * latency[1]["in_process_p50_ms"] / latency[16]["in_process_p50_ms"]
     )
-
-    targets = {
-        "p50_overhead_1_client_le_2ms": latency[1]["overhead_p50_ms"] <= 2.0,
-        "paired_p50_overhead_1_client_le_2ms": latency[1]["paired_overhead_p50_ms"] <= 2.0,
-        "throughput_ratio_16_clients_ge_4": throughput["ratio"] >= 4.0,
-        "isolation_max_abs_diff_le_1e-5": max(diffs) <= 1e-5,
-    }
-    payload = {
-        "preset": PRESET,
-        "image_size": SIZE,
-        "cameras": list(CAMERAS),
-        "steps_per_client": args.steps,
-        "warmup": args.warmup,
-        "threads": args.threads,
-        "server": {"max_batch": 16, "max_wait_ms": 5},
+    return {
         "latency_ms": {str(n): v for n, v in latency.items()},
         "throughput_16_clients": throughput,
         "isolation": {
@@ -289,16 +264,22 @@ def main() -> None:
                 np.mean([b for c in concurrent["clients"] for b in c["batch"]])
             ),
         },
-        "targets_met": targets,
-        "load_average_1_5_15min": {"before": load_before, "after": os.getloadavg()},
+        "targets_met": {
+            "p50_overhead_1_client_le_2ms": latency[1]["overhead_p50_ms"] <= 2.0,
+            "paired_p50_overhead_1_client_le_2ms": latency[1]["paired_overhead_p50_ms"] <= 2.0,
+            "throughput_ratio_16_clients_ge_4": throughput["ratio"] >= 4.0,
+            "isolation_max_abs_diff_le_1e-5": max(diffs) <= 1e-5,
+        },
     }
-    path = write_results("serving", payload)
 
+
+def print_run(threads: int, run: dict) -> None:
     print(
+        f"torch threads {threads}\n"
         f"{'clients':>7} {'in-proc p50':>11} {'p99':>7} {'served p50':>10} {'p99':>7} "
         f"{'+p50':>6} {'+p99':>6} {'paired +p50':>11} {'+p99':>6} {'batch':>5}   (ms)"
     )
-    for n, row in latency.items():
+    for n, row in run["latency_ms"].items():
         print(
             f"{n:>7} {row['in_process_p50_ms']:>11.2f} {row['in_process_p99_ms']:>7.2f} "
             f"{row['served_p50_ms']:>10.2f} {row['served_p99_ms']:>7.2f} "
@@ -306,16 +287,56 @@ def main() -> None:
             f"{row['paired_overhead_p50_ms']:>11.2f} {row['paired_overhead_p99_ms']:>6.2f} "
             f"{row['mean_batch']:>5.1f}"
         )
-    per_round = ", ".join(f"{r['ratio']:.2f}" for r in rounds)
+    tp = run["throughput_16_clients"]
+    per_round = ", ".join(f"{r['ratio']:.2f}" for r in tp["rounds"])
     print(
-        f"throughput at 16 clients: batched {throughput['batched_steps_per_s']:.1f} steps/s, "
-        f"one at a time {throughput['one_at_a_time_steps_per_s']:.1f} steps/s, "
-        f"ratio {throughput['ratio']:.2f}x (median of rounds {per_round}; target >= 4; in "
-        f"process, batch 16 vs 16 x batch 1: {throughput['in_process_ratio']:.2f}x)"
+        f"throughput at 16 clients: batched {tp['batched_steps_per_s']:.1f} steps/s, "
+        f"one at a time {tp['one_at_a_time_steps_per_s']:.1f} steps/s, "
+        f"ratio {tp['ratio']:.2f}x (median of rounds {per_round}; target >= 4; in "
+        f"process, batch 16 vs 16 x batch 1: {tp['in_process_ratio']:.2f}x)"
     )
-    print(f"isolation: max |batched - alone| = {max(diffs):.2e} over 16 sessions (target <= 1e-5)")
-    print(f"targets met: {targets}")
-    print(f"wrote {path}")
+    diff = run["isolation"]["max_abs_diff"]
+    print(f"isolation: max |batched - alone| = {diff:.2e} over 16 sessions (target <= 1e-5)")
+    print(f"targets met: {run['targets_met']}\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=60, help="steps per client per run")
+    parser.add_argument("--warmup", type=int, default=4, help="first steps left out of latency")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        nargs="+",
+        default=sorted({1, torch.get_num_threads()}),
+        help="torch thread counts, each measured in full (server and peer; default: 1 and "
+        "torch's default, which is what `recat-rl serve` uses)",
+    )
+    parser.add_argument("--isolation-steps", type=int, default=12)
+    parser.add_argument("--rounds", type=int, default=3, help="throughput rounds (odd: a median)")
+    args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error(f"--rounds: expected an int >= 1, got {args.rounds}")
+    if min(args.threads) < 1:
+        parser.error(f"--threads: expected ints >= 1, got {args.threads}")
+    load_before = os.getloadavg()
+    folder = make_checkpoint(tempfile.mkdtemp(prefix="serving-bench-"))
+    policy = load_policy(folder)
+    runs = {}
+    for threads in args.threads:
+        runs[str(threads)] = measure(folder, policy, threads, args)
+        print_run(threads, runs[str(threads)])
+    payload = {
+        "preset": PRESET,
+        "image_size": SIZE,
+        "cameras": list(CAMERAS),
+        "steps_per_client": args.steps,
+        "warmup": args.warmup,
+        "server": {"max_batch": 16, "max_wait_ms": 5},
+        "by_torch_threads": runs,
+        "load_average_1_5_15min": {"before": load_before, "after": os.getloadavg()},
+    }
+    print(f"wrote {write_results('serving', payload)}")
 
 
 if __name__ == "__main__":
