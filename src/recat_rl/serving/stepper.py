@@ -47,7 +47,6 @@ from torchrl.modules import set_recurrent_mode
 
 from recat_rl import keys
 from recat_rl.modules.action_queue import QUEUE_NOISE, REPLANNED
-from recat_rl.modules.observations import camera_frames, proprio_frames
 from recat_rl.modules.policy import ChunkedPolicy
 from recat_rl.serving.session import Session
 
@@ -119,14 +118,22 @@ class SessionStepper:
             raise ValueError(f"observation: expected cameras {sorted(self.cameras)}, got {got}")
         tensors = {keys.image(c): self._tensor(f"image.{c}", images[c]) for c in self.cameras}
         tensors[keys.STATE] = self._tensor("state", observation.get("state"))
-        wanted = {keys.image(c): torch.uint8 for c in self.cameras} | {keys.STATE: torch.float32}
-        for key, dtype in wanted.items():
-            if tensors[key].dtype != dtype:
-                raise ValueError(f"{key}: expected dtype {dtype}, got {tensors[key].dtype}")
-        row = TensorDict({k: v.unsqueeze(0) for k, v in tensors.items()}, [1])
-        for c in self.cameras:
-            camera_frames(row, keys.image(c), self.image_size, torch.float32)
-        proprio_frames(row, keys.STATE, self.state_dim, torch.float32)
+        size, d_p = self.image_size, self.state_dim
+        for c in self.cameras:  # what the encoder's camera_frames would refuse, and float frames
+            image = tensors[keys.image(c)]
+            if image.dtype != torch.uint8 or tuple(image.shape) != (3, size, size):
+                raise ValueError(
+                    f"{keys.image(c)}: expected a camera image [3, {size}, {size}] uint8, got "
+                    f"{list(image.shape)} {image.dtype}"
+                )
+        state = tensors[keys.STATE]
+        if state.dtype != torch.float32 or tuple(state.shape) != (d_p,):
+            raise ValueError(
+                f"{keys.STATE}: expected proprioception [{d_p}] float32, got "
+                f"{list(state.shape)} {state.dtype}"
+            )
+        if not bool(torch.isfinite(state).all()):
+            raise ValueError(f"{keys.STATE}: proprioception contains NaN or inf; expected finite")
         return tensors
 
     @staticmethod
