@@ -341,6 +341,39 @@ def test_stepper_rows_are_their_session_alone(family):
         assert [r for _, r in alone] == [t % policy.queue.execute == 0 for t in range(T)]
 
 
+@pytest.mark.parametrize("family", ["recat", "diffusion"])
+def test_a_steady_batch_steps_on_from_its_own_next_state(family):
+    """Sessions that step again together, in order, start from the last batch's next state as
+    it is: the same actions as when their rows are stacked anew (here forced by swapping the
+    order at every step), and the policy never writes its input (every state committed at a
+    step keeps its values through the later steps)."""
+    torch.manual_seed(0)
+    memory = MemoryConfig(kind="recat" if family == "recat" else "none")
+    policy = PolicyConfig(policy=family, preset="tiny", memory=memory).build()
+    policy.set_normalization({"min": -torch.ones(8), "max": torch.ones(8)}, mode="min_max")
+    store = SessionStore(max_sessions=4, idle_timeout_s=60.0)
+    T, streams = 6, [observations(20 + i, 6) for i in range(2)]
+
+    def run(swap: bool):
+        stepper = SessionStepper(policy)
+        pair = [store.open(stepper.initial_state(), stepper.noise_shape) for _ in range(2)]
+        for i, s in enumerate(pair):
+            s.reset(INSTRUCTIONS[i], seed=i)
+        actions, committed = [[], []], []
+        for t in range(T):
+            order = [1, 0] if swap and t % 2 else [0, 1]
+            obs = [stepper.check(streams[i][t]) for i in order]
+            for i, r in zip(order, stepper.step([pair[i] for i in order], obs), strict=True):
+                actions[i].append(r.action)
+            committed += [(s.state, {k: v.clone() for k, v in s.state.items()}) for s in pair]
+        for state, values in committed:
+            for k, v in values.items():
+                torch.testing.assert_close(state[k], v, atol=0, rtol=0, msg=f"{k} was written")
+        return np.stack(actions)
+
+    np.testing.assert_allclose(run(swap=False), run(swap=True), atol=1e-5, rtol=0)
+
+
 def test_a_row_the_policy_refuses_fails_alone_in_its_batch(servers):
     """An instruction too long for the policy passes the checks and fails in the batched
     forward: the batch is rerun row by row, only that session gets the error."""

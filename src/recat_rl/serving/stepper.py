@@ -11,7 +11,10 @@ sequential mode without autograd, and commits to every session its ``("next", st
 (a session's state is a dict of tensors by state key).
 Row ``i``'s result therefore depends only on session ``i`` (its state, observation and noise):
 the same session gives the same actions alone or batched, up to the float rounding of batched
-kernels. Nothing is committed when the forward raises.
+kernels. Nothing is committed when the forward raises. When the same sessions step again in
+the same order (a lone robot, a steady fleet), the last batch's next state is this batch's input
+as it is, without stacking rows (the policy writes its next state into new tensors, never into
+its input).
 
 Examples:
     >>> import numpy as np, torch
@@ -64,6 +67,26 @@ class StepResult:
     forward_ms: float
 
 
+@dataclass(frozen=True)
+class _Batch:
+    """The last step's batch: its sessions in order, the state rows committed to them (views of
+    ``states``, the batch's next state by key) and the instructions it ran with."""
+
+    sessions: tuple[Session, ...]
+    rows: tuple[dict, ...]
+    states: dict
+    texts: tuple[str, ...]
+    text_stack: NonTensorStack
+
+    def continues(self, sessions: Sequence[Session]) -> bool:
+        """Whether ``sessions`` are this batch's, in order, each still at the state this batch
+        gave it (no reset since), so that ``states`` is their stacked state as it is."""
+        return len(sessions) == len(self.sessions) and all(
+            s is t and s.state is row
+            for s, t, row in zip(sessions, self.sessions, self.rows, strict=True)
+        )
+
+
 class SessionStepper:
     """Batched steps of ``policy`` over sessions (see the module docstring)."""
 
@@ -85,6 +108,7 @@ class SessionStepper:
         self.image_size = int(encoder.image_size)
         self.state_dim = int(encoder.state_dim)
         self.noise_shape = (policy.decoder.horizon, policy.decoder.action_dim)
+        self._last: _Batch | None = None
 
     def spec(self) -> dict:
         """What a client needs to know to build observations (sent in the ``hello`` reply)."""
@@ -153,31 +177,38 @@ class SessionStepper:
         for s in sessions:
             if not s.started or not s.instruction:
                 raise ValueError(f"session {s.id}: no episode with an instruction; reset first")
-        n = len(sessions)
-        # plain tensors per key: stacking and unbinding them is several times cheaper than
-        # stacking and indexing tensordicts, row by row
-        rows = {k: torch.stack([s.state[k] for s in sessions]) for k in self.state_keys}
+        n, last = len(sessions), self._last
+        if last is not None and last.continues(sessions):
+            rows = dict(last.states)  # the same sessions again, in order: last batch's next state
+        else:  # plain tensors per key: cheaper to stack and unbind than tensordicts, row by row
+            rows = {k: torch.stack([s.state[k] for s in sessions]) for k in self.state_keys}
         rows |= {k: torch.stack([o[k] for o in observations]) for k in observations[0]}
         rows[keys.IS_INIT] = torch.tensor([[s.is_init] for s in sessions])
         rows[QUEUE_NOISE] = torch.stack([s.noise for s in sessions])
         td = TensorDict(rows, [n], device=self.device)
-        td.set(keys.INSTRUCTION, NonTensorStack(*[s.instruction for s in sessions]))
+        texts = tuple(s.instruction for s in sessions)
+        same_texts = last is not None and last.texts == texts
+        text_stack = last.text_stack if same_texts else NonTensorStack(*texts)
+        td.set(keys.INSTRUCTION, text_stack)
         tic = time.perf_counter()
         with set_recurrent_mode(False):
             out = self.policy(td)
         forward_ms = 1000 * (time.perf_counter() - tic)
         nxt = out.get("next")
-        states = {k: nxt.get(k).cpu().unbind(0) for k in self.state_keys}
+        batch_states = {k: nxt.get(k).cpu() for k in self.state_keys}
+        states = {k: v.unbind(0) for k, v in batch_states.items()}
         action, chunk = out.get(keys.ACTION).cpu(), out.get(keys.ACTION_CHUNK).cpu()
         replanned = out.get(REPLANNED).reshape(n).tolist()
-        results = []
+        results, committed = [], []
         for i, session in enumerate(sessions):
-            # views of the batch's next state: no copy (the next step stacks them into new
-            # tensors, so nothing writes them); a batch is freed once all its rows moved on
-            session.advance({k: v[i] for k, v in states.items()}, replanned[i])
+            # views of the batch's next state, no copy: nothing writes them (the policy writes
+            # new tensors); a batch is freed once all its rows moved on
+            committed.append({k: v[i] for k, v in states.items()})
+            session.advance(committed[-1], replanned[i])
             results.append(
                 StepResult(
                     action[i].numpy(), chunk[i].numpy(), replanned[i], session.steps, forward_ms
                 )
             )
+        self._last = _Batch(tuple(sessions), tuple(committed), batch_states, texts, text_stack)
         return results
