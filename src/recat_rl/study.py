@@ -135,6 +135,8 @@ class StudyConfig:
     train_workers: int = 1
     """methods of a task trained at once, each in its own process (with ``threads`` threads):
     on 2 cores two 1-thread trainings side by side take the time of the longer one"""
+    checkpoints: int = 4
+    """checkpoints per training, every ``steps // checkpoints`` steps, all kept"""
 
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
@@ -213,7 +215,8 @@ def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
                 lr=cfg.lr,
                 warmup_steps=max(1, cfg.steps // 20),
                 log_every=max(1, cfg.steps // 20),
-                checkpoint_every=max(1, cfg.steps // 4),
+                checkpoint_every=max(1, cfg.steps // cfg.checkpoints),
+                keep_last=cfg.checkpoints + 1,  # + the last step's, when steps is no multiple
                 out_dir=str(run),
                 seed=cfg.seed,
             ),
@@ -231,7 +234,7 @@ def _timed_train(cfg: StudyConfig, data: Path, run: Path, method: str) -> float:
     return time.perf_counter() - t0
 
 
-def _train_all(cfg: StudyConfig, data: Path, task_dir: Path) -> dict[str, float]:
+def train_methods(cfg: StudyConfig, data: Path, task_dir: Path) -> dict[str, float]:
     """Train every method on ``data`` (``train_workers`` at once, each in a spawned process);
     returns each training's wall time. Each run is seeded on its own, so where it ran does not
     change its result."""
@@ -244,13 +247,20 @@ def _train_all(cfg: StudyConfig, data: Path, task_dir: Path) -> dict[str, float]
         return {m: f.result() for m, f in futures.items()}
 
 
-def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, Any]:
-    info = run / "eval" / "eval_info.json"
+def evaluate_checkpoint(
+    cfg: StudyConfig, task: str, checkpoint: Path, out_dir: Path, name: str
+) -> dict[str, Any]:
+    """The study's evaluation of ``checkpoint`` (a run folder: its latest; or a step folder) on
+    ``task``: ``cfg.episodes`` rollouts from the evaluation seeds, results under ``out_dir``
+    (read back when they hold that many rollouts of ``task``). Returns the aggregated block."""
+    info = out_dir / "eval_info.json"
     if info.exists():
         aggregated = json.loads(info.read_text())["aggregated"]
         if aggregated["tasks"].get(task, {}).get("episodes") == cfg.episodes:
             return aggregated  # evaluated earlier with the same protocol
-    policy = load_policy(run).to("cuda" if torch.cuda.is_available() else "cpu")
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    policy = load_policy(checkpoint).to("cuda" if torch.cuda.is_available() else "cpu")
     cycle = cfg.episode_instructions(task)
     return evaluate(
         policy,
@@ -258,9 +268,9 @@ def _evaluate(cfg: StudyConfig, task: str, run: Path, method: str) -> dict[str, 
         episodes=cfg.episodes,
         num_envs=cfg.num_envs,
         seed=EVAL_SEED,
-        out_dir=run / "eval",
+        out_dir=out_dir,
         videos=cfg.videos,
-        name=method,
+        name=name,
         env_options=cfg.env_options(task),
         max_steps=cfg.max_steps,
         instructions={task: cycle} if cycle else None,
@@ -306,14 +316,14 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
                 "use a seed that keeps them apart"
             )
         t0 = time.perf_counter()
-        for method, seconds in _train_all(cfg, data, out / task).items():
+        for method, seconds in train_methods(cfg, data, out / task).items():
             times[f"{task}/{method}/train_s"] = seconds
         times[f"{task}/train_wall_s"] = time.perf_counter() - t0
         clock.save()
         for method in cfg.methods:
             run = out / task / method
             t0 = time.perf_counter()
-            per_method[method].append(_evaluate(cfg, task, run, method))
+            per_method[method].append(evaluate_checkpoint(cfg, task, run, run / "eval", method))
             times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
             clock.save()
     aggregated = {m: combine_tasks(blocks) for m, blocks in per_method.items()}

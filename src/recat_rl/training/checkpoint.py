@@ -93,7 +93,8 @@ def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
     return Path(run_dir) / CHECKPOINTS / f"{PREFIX}{step}"
 
 
-def _step_of(folder: Path) -> int | None:
+def step_of(folder: Path) -> int | None:
+    """The step of a checkpoint folder ``step_<step>`` (``None`` for any other name)."""
     suffix = folder.name[len(PREFIX) :]
     return int(suffix) if folder.name.startswith(PREFIX) and suffix.isdigit() else None
 
@@ -103,8 +104,8 @@ def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
     root = Path(run_dir) / CHECKPOINTS
     if not root.is_dir():
         return []
-    folders = [p for p in root.iterdir() if p.is_dir() and _step_of(p) is not None]
-    return sorted(folders, key=_step_of)
+    folders = [p for p in root.iterdir() if p.is_dir() and step_of(p) is not None]
+    return sorted(folders, key=step_of)
 
 
 def remove_partial(run_dir: str | os.PathLike) -> list[str]:
@@ -203,7 +204,7 @@ def load_checkpoint(path_or_run_dir: str | os.PathLike) -> Checkpoint:
         raise CheckpointError(f"{state_path}: unreadable trainer state ({err})") from err
     if not isinstance(trainer_state, dict) or "step" not in trainer_state:
         raise CheckpointError(f"{state_path}: expected a dict with a 'step' entry")
-    if trainer_state["step"] != _step_of(folder):
+    if trainer_state["step"] != step_of(folder):
         raise CheckpointError(
             f"{state_path}: holds step {trainer_state['step']}, but the folder is {folder.name}"
         )
