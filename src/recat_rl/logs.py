@@ -42,22 +42,26 @@ def quiet_torchrl() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def code_version() -> str | None:
-    """The commit of the ``recat_rl`` source a measurement ran (``git describe --always
-    --dirty``: ``-dirty`` when it had uncommitted changes), ``None`` outside a git checkout."""
-    try:
-        done = subprocess.run(
-            ["git", "-C", str(Path(__file__).parent), "describe", "--always", "--dirty"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        )
-    except (OSError, subprocess.TimeoutExpired):
+def code_version(path: str | os.PathLike | None = None) -> str | None:
+    """The commit of the git checkout holding ``path`` (default: the ``recat_rl`` source), its
+    first 12 hex digits, with ``-dirty`` when tracked files have uncommitted changes; ``None``
+    outside a git checkout (an installed wheel) or without git."""
+    where = str(Path(__file__).parent if path is None else path)
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(
+                ["git", "-C", where, *args], capture_output=True, text=True, timeout=10
+            )
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "--short=12", "HEAD")
+    if not commit:
         return None
-    if done.returncode != 0:
-        return None
-    return done.stdout.strip() or None
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return f"{commit}-dirty" if dirty else commit
 
 
 def machine() -> dict[str, Any]:
