@@ -2,8 +2,9 @@
 
     recat-rl probe --checkpoint runs/demo/count/recat runs/demo/count/no_memory --tasks count
 
-For every checkpoint (a run folder or a step folder) and task, roll the policy out on
-``episodes`` held-out scenes and probe its features for the task's hidden state
+For every checkpoint (a run folder or a step folder; named in the output by the last parts of
+its run folder that tell the runs apart, e.g. ``demo_seed0/count/recat``) and task, roll the
+policy out on ``episodes`` held-out scenes and probe its features for the task's hidden state
 (:mod:`recat_rl.evaluation.probes`): ``z`` (the memoryless control), every memory block's
 output and ``m``.
 
@@ -187,16 +188,14 @@ def run(config: ProbeConfig) -> dict[str, Any]:
     torch.set_num_threads(1)
     tic = time.perf_counter()
     policies: dict[str, Any] = {}
-    for checkpoint in config.checkpoint:
+    names = run_names([_run_dir(Path(c)) for c in config.checkpoint])
+    for checkpoint, name in zip(config.checkpoint, names, strict=True):
         manifest = demonstrations(checkpoint, config.data)
         tasks = config.tasks or (manifest["task"],)
         for task in tasks:
             task_targets(task)
             held_out_options(manifest, task, config.seed, config.episodes)
         policy = ChunkedPolicy.from_pretrained(checkpoint, ema=config.ema)
-        name = _run_dir(Path(checkpoint)).name
-        if name in policies:
-            raise ValueError(f"checkpoint: two runs named {name!r}; give distinct run folders")
         entry: dict[str, Any] = {
             "checkpoint": str(checkpoint),
             "summary": policy.summary(),
@@ -277,6 +276,32 @@ def plot_probes(result: dict[str, Any], path: Path) -> None:
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def run_names(runs: list[Path]) -> list[str]:
+    """A name per run folder: its last path parts, as few as tell the runs apart.
+
+    Examples:
+        >>> run_names([Path("runs/a/count/recat"), Path("runs/b/count/recat"), Path("x/gru")])
+        ['a/count/recat', 'b/count/recat', 'gru']
+        >>> run_names([Path("runs/recat"), Path("./runs/recat")])
+        Traceback (most recent call last):
+        ...
+        ValueError: checkpoint: runs/recat is given twice; expected distinct run folders
+    """
+    real = [p.resolve() for p in runs]
+    for i, p in enumerate(real):
+        if p in real[:i]:
+            raise ValueError(f"checkpoint: {runs[i]} is given twice; expected distinct run folders")
+    full = [Path(os.path.abspath(p)) for p in runs]  # as given: a link keeps its own name
+    names = []
+    for p in full:
+        others = [q for q in full if q != p]
+        k = 1
+        while any(q.parts[-k:] == p.parts[-k:] for q in others):
+            k += 1
+        names.append("/".join(p.parts[-k:]))
+    return names
 
 
 def main(argv: list[str] | None = None) -> int:
