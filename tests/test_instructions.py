@@ -181,7 +181,7 @@ def test_evaluation_instructions_are_checked(tmp_path):
 
 def test_bench_instructions_runs_end_to_end(tmp_path, monkeypatch):
     """A tiny config of the quick profile: 3 demos and 3 rollouts (one per instruction) per
-    task, 2 training steps per method; writes benchmarks/results/instructions.{json,md}."""
+    task, 2 training steps per method; writes benchmarks/results/instructions.{json,md,png}."""
     monkeypatch.chdir(tmp_path)
     tiny = ["--demos", "3", "--steps", "2", "--batch-size", "1", "--episodes", "3"]
     tiny += ["--num-envs", "1", "--max-steps", "4", "--image-size", "16", "--train-workers", "1"]
@@ -206,5 +206,6 @@ def test_bench_instructions_runs_end_to_end(tmp_path, monkeypatch):
         )
     md = Path("benchmarks/results/instructions.md").read_text()
     assert "## Per instruction" in md
+    assert "](instructions.png)" in md and Path("benchmarks/results/instructions.png").is_file()
     for method in ("recat", "no_memory", "short_history"):
         assert sum(line.startswith(f"| {method} | ") for line in md.splitlines()) >= 1 + 2 * 4

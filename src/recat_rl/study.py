@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -72,7 +73,7 @@ from recat_rl.evaluation.report import (
     summary_table,
     write_study_media,
 )
-from recat_rl.files import write_json_atomic, write_text_atomic
+from recat_rl.files import write_atomic, write_json_atomic, write_text_atomic
 from recat_rl.modules.configuration import DecoderConfig, EncoderConfig, PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.config import TrainConfig
@@ -457,7 +458,12 @@ def _bench(argv: list[str] | None, name: str, profiles: dict[str, StudyConfig], 
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path / f"{name}.json", {"profile": profile, **result})
-    write_text_atomic(path / f"{name}.md", (Path(cfg.out) / "table.md").read_text())
+    table = (Path(cfg.out) / "table.md").read_text()
+    figure = Path(cfg.out) / "comparison.png"
+    if figure.exists():  # beside the table, as <name>.png, so that its link works there too
+        write_atomic(path / f"{name}.png", lambda tmp: shutil.copyfile(figure, tmp))
+        table = table.replace(f"]({figure.name})", f"]({name}.png)")
+    write_text_atomic(path / f"{name}.md", table)
     return 0
 
 
