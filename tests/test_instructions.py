@@ -188,6 +188,7 @@ def test_bench_instructions_runs_end_to_end(tmp_path, monkeypatch):
     assert main(["bench", "instructions", "--quick", "--out", "run", *tiny]) == 0
     result = json.loads(Path("benchmarks/results/instructions.json").read_text())
     assert result["profile"] == "quick"
+    assert {"code", "cpu_count", "torch"} <= set(result["machine"])
     assert set(result["success_by_instruction"]) == {"recat", "no_memory", "short_history"}
     for method, tasks in result["success_by_instruction"].items():
         assert list(tasks) == ["count", "timer"]

@@ -27,6 +27,7 @@ from pathlib import Path
 import tyro
 
 from recat_rl.files import write_json_atomic
+from recat_rl.logs import machine
 from recat_rl.study import StudyConfig, run_study
 
 DEMO = StudyConfig(
@@ -57,7 +58,7 @@ def bench(argv: list[str] | None = None) -> int:
     success rate with its Wilson interval, the stage table (the share of rollouts per stage,
     e.g. 1 / 2 / 3+ scoops), the peak memory (per method in evaluation, and the peak resident
     set of this process, training included, and of its largest child process, an env worker),
-    and the wall time of every stage and in total."""
+    the wall time of every stage and in total, and the machine and code commit it ran on."""
     result = run_study(_cli(argv, "recat-rl bench demo"))
     methods = {}
     for method, agg in result["aggregated"].items():
@@ -76,5 +77,6 @@ def bench(argv: list[str] | None = None) -> int:
     }
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / "demo.json", {**keep, "methods": methods, "peak_rss": peak})
+    record = {"machine": machine(), **keep, "methods": methods, "peak_rss": peak}
+    write_json_atomic(path / "demo.json", record)
     return 0

@@ -74,6 +74,7 @@ from recat_rl.evaluation.report import (
     write_study_media,
 )
 from recat_rl.files import write_atomic, write_json_atomic, write_text_atomic
+from recat_rl.logs import machine
 from recat_rl.modules.configuration import DecoderConfig, EncoderConfig, PolicyConfig
 from recat_rl.training.checkpoint import latest_checkpoint, load_checkpoint
 from recat_rl.training.config import TrainConfig
@@ -457,7 +458,7 @@ def _bench(argv: list[str] | None, name: str, profiles: dict[str, StudyConfig], 
     result = run_study(cfg)
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / f"{name}.json", {"profile": profile, **result})
+    write_json_atomic(path / f"{name}.json", {"machine": machine(), "profile": profile, **result})
     table = (Path(cfg.out) / "table.md").read_text()
     figure = Path(cfg.out) / "comparison.png"
     if figure.exists():  # beside the table, as <name>.png, so that its link works there too
