@@ -19,8 +19,8 @@ state); every loop is bounded (``--steps`` per client).
 * **Throughput** at 16 clients: steps per second over all sessions, on a server that batches
   (``--max-batch 16``) and on one that serves one step at a time (``--max-batch 1``), both
   running (an idle server takes no CPU). The two alternate for ``--rounds`` rounds and the
-  ratio is taken per round, so that a change of the machine's speed between them (a shared VM's
-  speed moved 1.5x within minutes) does not enter it; the median round is reported, with every
+  ratio is taken per round, so that a change of the machine's speed between them (a shared
+  VM's speed drifts within minutes) does not enter it; the median round is reported, with every
   round. Target: ratio >= 4. For scale, the in-process ratio ``16 * p50(batch 1) / p50(batch
   16)`` is what batching alone can give on the machine.
 * **Isolation**: 16 clients with different instructions and observation streams run an episode

@@ -53,9 +53,9 @@ MESSAGE_TYPES = ("reset", "step", "close")
 MAX_MESSAGE_BYTES = 16 * 2**20
 """the largest frame either side accepts"""
 COMPRESSION = None
-"""websocket compression on both sides: none. A step carries about 25 kB of camera frames;
-per-message deflate of them and of the reply made a localhost round trip 1.3 ms instead of
-0.3 ms, more than sending the bytes uncompressed costs on a robot's network"""
+"""websocket compression on both sides: none. A step carries about 25 kB of camera frames, and
+per-message deflate of them (they barely compress) costs more time than sending them as they
+are takes on a robot's network"""
 TOKEN_ENV = "RECAT_RL_SERVE_TOKEN"
 """environment variable read for the token when none is given (server and client)"""
 
