@@ -3,6 +3,7 @@ one run per task and method, the merged tables, resumption, and bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -84,4 +85,20 @@ def test_unknown_method_fails_before_any_work(tmp_path, capsys):
     code = main(["demo", "--out", str(tmp_path / "d"), "--methods", "recat", "no_memroy"])
     assert code == 2
     assert "did you mean 'no_memory'" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_every_checkpoint_of_a_training_is_kept_evenly_spaced(tmp_path):
+    from recat_rl.training.checkpoint import list_checkpoints
+
+    tiny = {**TINY, "steps": 6, "episodes": 1}
+    cfg = StudyConfig(out=str(tmp_path), tasks=("recall",), methods=("no_memory",), **tiny)
+    run_study(dataclasses.replace(cfg, checkpoints=3))
+    names = [p.name for p in list_checkpoints(tmp_path / "recall" / "no_memory")]
+    assert names == ["step_2", "step_4", "step_6"]
+
+
+def test_a_study_without_checkpoints_fails_before_any_work(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "d"), "--checkpoints", "0"]) == 2
+    assert "checkpoints: expected a positive int, got 0" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()

@@ -298,6 +298,8 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     """Run the study (module docstring); returns what ``table.json`` holds."""
     for method in cfg.methods:
         cfg.policy_config(method)  # fail on an unknown method before any work
+    if cfg.checkpoints < 1:
+        raise ValueError(f"checkpoints: expected a positive int, got {cfg.checkpoints}")
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
