@@ -103,15 +103,16 @@ def main() -> None:
         ]
         blocks = [f.result() for f in futures]
     curves: dict[str, list[dict]] = {m: [] for m in cfg.methods}
+    clocks = {m: training_clock(task_dir / m) for m in cfg.methods}
+    losses = {m: scalar_log(task_dir / m, "loss") for m in cfg.methods}
     for (method, checkpoint), block in zip(jobs, blocks, strict=True):
-        run, step = task_dir / method, step_of(checkpoint)
-        result = block["tasks"][TASK]
+        step, result = step_of(checkpoint), block["tasks"][TASK]
         lo, hi = wilson_interval(result["successes"], result["episodes"])
         curves[method].append(
             {
                 "step": step,
-                "train_s": training_clock(run)[step],
-                "loss": scalar_log(run, "loss")[step],
+                "train_s": clocks[method][step],
+                "loss": losses[method][step],
                 "success_rate": result["success_rate"],
                 "successes": result["successes"],
                 "episodes": result["episodes"],

@@ -1,11 +1,11 @@
 """The wire format of ``recat-rl serve``: msgpack messages, numpy arrays as binary.
 
-Every message is one binary, uncompressed websocket frame holding one msgpack map with a ``"type"`` field.
-A numpy array travels as the msgpack extension type :data:`ARRAY_EXT` whose payload is itself
-msgpack: ``[dtype, shape, data]`` (``dtype`` a numpy dtype string such as ``"|u1"`` or
-``"<f4"``, ``shape`` a list of ints, ``data`` the C-ordered bytes). Only the dtypes of
-:data:`DTYPES` travel; a payload whose byte count does not match ``dtype`` and ``shape`` is a
-:class:`ProtocolError`.
+Every message is one binary, uncompressed websocket frame holding one msgpack map with a
+``"type"`` field. A numpy array travels as the msgpack extension type :data:`ARRAY_EXT` whose
+payload is itself msgpack: ``[dtype, shape, data]`` (``dtype`` a numpy dtype string such as
+``"|u1"`` or ``"<f4"``, ``shape`` a list of ints, ``data`` the C-ordered bytes). Only the
+dtypes of :data:`DTYPES` travel; a payload whose byte count does not match ``dtype`` and
+``shape`` is a :class:`ProtocolError`.
 
 Messages (client -> server):
 
@@ -53,9 +53,9 @@ MESSAGE_TYPES = ("reset", "step", "close")
 MAX_MESSAGE_BYTES = 16 * 2**20
 """the largest frame either side accepts"""
 COMPRESSION = None
-"""websocket compression on both sides: none. A step carries about 25 kB of camera frames, and
-per-message deflate of them (they barely compress) costs more time than sending them as they
-are takes on a robot's network"""
+"""websocket compression on both sides: none. A step carries about 25 kB of camera frames,
+which barely compress: deflating them on every message takes longer than sending them as they
+are over a robot's network"""
 TOKEN_ENV = "RECAT_RL_SERVE_TOKEN"
 """environment variable read for the token when none is given (server and client)"""
 
