@@ -131,10 +131,26 @@ def test_parameter_counts_are_the_claimed_ones():
         assert abs(memory[name] / memory["recurrent_only"] - 1) < 0.05, name
     assert memory["depth2"] < memory["recat"] / 2
     # a larger d_state, a larger memory; the decoder and encoder are the same in every method
-    assert memory["dstate32"] < memory["dstate64"] < memory["dstate128"] < memory["dstate256"]
+    assert memory["dstate16"] == memory["recat"]  # the tiny preset's state size is 16
+    sizes = [memory[f"dstate{n}"] for n in (16, 32, 64, 128, 256)]
+    assert sizes == sorted(set(sizes))
     assert build("short_history").num_parameters()[0] == build("no_memory").num_parameters()[0] + (
         build("recat").decoder.num_parameters()[0] - build("no_memory").decoder.num_parameters()[0]
     )
+
+
+def test_the_parameter_table_prints_from_a_fresh_interpreter():
+    """``python -m recat_rl.training.methods`` registers the baselines itself (a fresh process
+    has not imported them)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "recat_rl.training.methods", "tiny"],
+        capture_output=True, text=True, timeout=300, check=True,
+    ).stdout  # fmt: skip
+    rows = {line.split(" | ")[0].strip("| ") for line in out.splitlines()[2:]}
+    assert rows == set(METHODS)
 
 
 def window_actions(policy, td: TensorDict, t: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -12,7 +12,7 @@ import pytest
 from recat_rl.cli import main
 from recat_rl.demo import DEMO
 from recat_rl.envs.count import SHORT_INSTRUCTION
-from recat_rl.study import EVAL_SEED, PROFILES, StudyConfig, run_study
+from recat_rl.study import ABLATION_PROFILES, EVAL_SEED, PROFILES, StudyConfig, run_study
 
 
 def read_json(path):
@@ -102,3 +102,32 @@ def test_a_study_without_checkpoints_fails_before_any_work(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "d"), "--checkpoints", "0"]) == 2
     assert "checkpoints: expected a positive int, got 0" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_the_quick_ablations_are_the_demos_recipe_with_every_ablation():
+    quick = ABLATION_PROFILES["quick"]
+    recipe = {"out": quick.out, "methods": quick.methods, "videos": quick.videos}
+    assert dataclasses.replace(DEMO, **recipe) == quick
+    assert {"recat", "recurrent_only", "attention_only", "depth2"} <= set(quick.methods)
+    d_states = {quick.policy_config(m).memory.d_state for m in quick.methods}
+    assert {16, 64, 128} <= d_states  # the sweep; the tiny preset's is 16
+    assert {quick.policy_config(m).memory.rule for m in quick.methods} == {
+        "mamba2", "mamba3", "gated_deltanet2"
+    }  # fmt: skip
+
+
+def test_bench_ablations_writes_its_own_results(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    tiny = ["--demos", "1", "--steps", "2", "--batch-size", "1", "--episodes", "1"]
+    tiny += ["--num-envs", "1", "--max-steps", "4", "--image-size", "16", "--train-workers", "1"]
+    args = ["bench", "ablations", "--quick", "--out", "run", "--methods", "recat", "depth2"]
+    assert main([*args, *tiny]) == 0
+    result = read_json("benchmarks/results/ablations.json")
+    assert result["profile"] == "quick" and result["config"]["tasks"] == ["count"]
+    assert set(result["success"]) == {"recat", "depth2"}
+    depth = {
+        m: read_json(f"run/count/{m}/run_config.json")["policy"]["memory"]["num_blocks"]
+        for m in ("recat", "depth2")
+    }
+    assert depth == {"recat": 6, "depth2": 2}
+    assert not Path("benchmarks/results/table.json").exists()  # the main table stays as it was

@@ -3,7 +3,8 @@
 ``demo`` (the end-to-end demo, see :mod:`recat_rl.demo`), ``table`` (the paper-style results
 table of every method on the memory tasks, ``--quick`` for 2 CPU cores, see
 :mod:`recat_rl.study`), ``instructions`` (one policy per method on instructions that set the
-count and the wait, with stage tables per instruction, ``--quick`` too) and ``rules`` (the
+count and the wait, with stage tables per instruction, ``--quick`` too), ``ablations`` (the
+paper's ablations with the same protocol, ``--quick`` too) and ``rules`` (the
 update-rule self-check) are built in; any other name runs ``benchmarks/<name>.py`` of a source checkout
 (for example ``recat-rl bench memory_rules --quick``), which writes
 ``benchmarks/results/<name>.json``. The ``benchmarks/`` folder is the one of the source
@@ -24,6 +25,7 @@ BUILT_IN = {
     "demo": "recat_rl.demo:bench",
     "table": "recat_rl.study:bench",
     "instructions": "recat_rl.study:bench_instructions",
+    "ablations": "recat_rl.study:bench_ablations",
     "rules": "recat_rl.nn.mixers.selfcheck:main",
 }
 

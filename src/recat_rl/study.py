@@ -442,6 +442,32 @@ INSTRUCTION_PROFILES: dict[str, StudyConfig] = {
 }
 
 
+ABLATIONS = (
+    "recat",
+    "recurrent_only",
+    "attention_only",
+    "rule_mamba3",
+    "rule_gated_deltanet2",
+    "dstate64",
+    "dstate128",
+    "depth2",
+    "no_memory",
+)
+"""The paper's ablations (:data:`~recat_rl.training.methods.METHODS`): the hybrid memory
+(``recat``) against recurrent-only and attention-only memory, the update rule at matched
+parameters, the state size (the tiny preset's is 16), the depth (2 blocks instead of 6), and
+the memoryless floor."""
+ABLATION_PROFILES: dict[str, StudyConfig] = {
+    # 2 CPU cores: the demo's recipe (count, 40 demos, 3,000 steps, 20 rollouts) per ablation.
+    "quick": dataclasses.replace(
+        PROFILES["quick"], out="runs/ablations_quick", tasks=("count",), methods=ABLATIONS,
+        steps=3000,
+    ),
+    # One GPU: the full table's recipe on the three memory tasks.
+    "full": dataclasses.replace(PROFILES["full"], out="runs/ablations_full", methods=ABLATIONS),
+}  # fmt: skip
+
+
 def _bench(argv: list[str] | None, name: str, profiles: dict[str, StudyConfig], doc: str) -> int:
     """The study of ``profiles["full"]`` (``profiles["quick"]`` with ``--quick``), any field
     overridable, recorded to ``benchmarks/results/<name>.json`` and ``<name>.md``."""
@@ -484,3 +510,10 @@ def bench_instructions(argv: list[str] | None = None) -> int:
     :data:`INSTRUCTION_PROFILES`), recorded to ``benchmarks/results/instructions.json`` and
     ``instructions.md``."""
     return _bench(argv, "instructions", INSTRUCTION_PROFILES, bench_instructions.__doc__)
+
+
+def bench_ablations(argv: list[str] | None = None) -> int:
+    """``recat-rl bench ablations [--quick]``: the paper's ablations (:data:`ABLATIONS`) with
+    the study's protocol (profile ``full`` unless ``--quick``, see :data:`ABLATION_PROFILES`),
+    recorded to ``benchmarks/results/ablations.json`` and ``ablations.md``."""
+    return _bench(argv, "ablations", ABLATION_PROFILES, bench_ablations.__doc__)

@@ -10,7 +10,8 @@ name selects one comparison:
   ``recurrent_only``, ``gated_retrieval`` (Gated Memory Policy style);
 * update rules at matched parameters: ``rule_mamba3``, ``rule_gated_deltanet``,
   ``rule_gated_deltanet2`` (``recat`` is Mamba-2);
-* capacity: ``depth2`` (2 memory blocks; ``recat`` has 6), ``dstate32`` .. ``dstate256``;
+* capacity: ``depth2`` (2 memory blocks; ``recat`` has 6), ``dstate16`` .. ``dstate256``
+  (the memory's Mamba-2 state size; the presets': tiny 16, small 32, paper 128);
 * memory-to-action conditioning: ``cond_late_fusion``, ``cond_adaln``, ``cond_scale``,
   ``cond_gate``, ``cond_dropout`` (memory dropout 0.3 on every-block cross-attention; ``recat``
   is every-block cross-attention);
@@ -40,6 +41,7 @@ import sys
 
 import torch
 
+import recat_rl.baselines  # noqa: F401  (registers the baselines' memory kinds: lstm, gru, ...)
 from recat_rl.modules.configuration import PolicyConfig
 
 METHODS: dict[str, dict] = {
@@ -57,7 +59,7 @@ METHODS: dict[str, dict] = {
     "rule_gated_deltanet": {"memory.rule": "gated_deltanet"},
     "rule_gated_deltanet2": {"memory.rule": "gated_deltanet2"},
     "depth2": {"memory.num_blocks": 2},
-    **{f"dstate{n}": {"memory.d_state": n} for n in (32, 64, 128, 256)},
+    **{f"dstate{n}": {"memory.d_state": n} for n in (16, 32, 64, 128, 256)},
     "cond_late_fusion": {"decoder.conditioning": "late_fusion"},
     "cond_adaln": {"decoder.conditioning": "adaln"},
     "cond_scale": {"decoder.conditioning": "scale"},
