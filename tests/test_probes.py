@@ -13,7 +13,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from recat_rl.cli import main
-from recat_rl.envs.count import SHORT_INSTRUCTION
+from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
 from recat_rl.evaluation.probes import fit_probe
 
 ENV = ["--image-size", "32", "--control-hz", "5", "--layout-seed", "0", "--layout-jitter", "0.03"]
@@ -81,6 +81,20 @@ def test_probe_refuses_seeds_of_the_demonstrations(run, tmp_path, capsys):
     assert main([*args, "--seed", "0", "--out", str(out)]) == 2
     assert "overlap the demonstrations' reset seeds 0 .. 1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_probe_rollouts_cycle_the_instructions_of_the_demonstrations(run, tmp_path):
+    """A dataset of several instructions (one, then two scoops): held-out rollout ``i`` gets
+    the ``i % 2``-th, as in the study's evaluation, and the results record which."""
+    demos, out = tmp_path / "demos", tmp_path / "probes.json"
+    cycle = [CountEnv.make_instruction(n, flower=False) for n in (1, 2)]
+    collect = ["collect", "--task", "count", "--episodes", "2", "--out", str(demos), *ENV]
+    assert main([*collect, "--instructions", *cycle, "--no-progress"]) == 0
+    args = ["probe", "--checkpoint", str(run), "--data", str(demos), "--episodes", "3"]
+    assert main([*args, "--max-steps", "2", "--folds", "2", "--out", str(out)]) == 0
+    count = json.loads(out.read_text())["policies"]["run"]["tasks"]["count"]
+    assert count["instructions"] == [cycle[0], cycle[1], cycle[0]]
+    assert "instruction" not in count["env_options"]
 
 
 def _synthetic_count(rng: np.random.Generator, episodes: int = 24):

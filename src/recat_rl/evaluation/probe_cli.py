@@ -10,15 +10,17 @@ output and ``m``.
 
 Held-out scenes: the envs are built with the options of the run's demonstrations (read from the
 dataset's manifest: image size, control rate, layout and its jitter, and the instruction when
-the task is the dataset's), and reset from seeds ``seed .. seed + episodes - 1``; a seed that a
-demonstration attempt used (``manifest seed .. + next_attempt``) is refused, so no rollout
-starts where a demonstration did.
+the task is the dataset's; a dataset of several instructions gives rollout ``i`` the
+``i % n``-th, as the study's evaluation does), and reset from seeds
+``seed .. seed + episodes - 1``; a seed that a demonstration attempt used
+(``manifest seed .. + next_attempt``) is refused, so no rollout starts where a demonstration
+did.
 
 Output: ``--out`` (default ``benchmarks/results/probes.json``, written atomically) with the
-machine, the config, and per checkpoint and task the rollouts (seeds, lengths, success), the
-folds (episodes fitted on / held out), and per target and feature the held-out ``score``
-(accuracy or R²), the ``chance`` score, the per-fold scores, the score over the episode
-(``by_progress``) and, for discrete targets, by the steps since the target last changed
+machine, the config, and per checkpoint and task the rollouts (seeds, instructions, lengths,
+success), the folds (episodes fitted on / held out), and per target and feature the held-out
+``score`` (accuracy or R²), the ``chance`` score, the per-fold scores, the score over the
+episode (``by_progress``) and, for discrete targets, by the steps since the target last changed
 (``by_lag``: 0 .. 5, then 6 or more; ``lag_steps`` counts the rows of each bin), and on the
 steps of the successful and of the failed rollouts apart (``by_outcome``; ``outcome_steps``
 counts them: a failed rollout's count is the env's, which the policy's memory may not share);
@@ -133,6 +135,18 @@ def held_out_options(manifest: dict[str, Any], task: str, seed: int, episodes: i
     return options
 
 
+def held_out_instructions(manifest: dict[str, Any], task: str) -> tuple[str, ...]:
+    """The instructions the demonstrations of ``task`` cycled through (``()``: one for all, in
+    :func:`held_out_options`); the held-out rollouts cycle through them the same way.
+
+    Examples:
+        >>> m = {"task": "count", "instructions": ["scoop once", "scoop twice"]}
+        >>> held_out_instructions(m, "count"), held_out_instructions(m, "recall")
+        (('scoop once', 'scoop twice'), ())
+    """
+    return tuple(manifest.get("instructions", ())) if task == manifest["task"] else ()
+
+
 def probe_rollouts(rollouts: Rollouts, folds: int, bins: int) -> dict[str, Any]:
     """Every target of ``rollouts.task`` probed from every recorded feature (JSON-ready)."""
     report: dict[str, Any] = {}
@@ -211,11 +225,13 @@ def run(config: ProbeConfig) -> dict[str, Any]:
                 seed=config.seed,
                 env_options=options,
                 max_steps=config.max_steps,
+                instructions=held_out_instructions(manifest, task) or None,
             )
             rolled = time.perf_counter() - start
             entry["tasks"][task] = {
                 "env_options": options,
                 "seeds": [r.seed for r in rollouts.results],
+                "instructions": [r.instruction for r in rollouts.results],
                 "lengths": [r.length for r in rollouts.results],
                 "success": [r.success for r in rollouts.results],
                 "success_rate": float(np.mean([r.success for r in rollouts.results])),

@@ -50,7 +50,7 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -272,10 +272,12 @@ def record_rollouts(
     seed: int,
     env_options: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
+    instructions: Sequence[str] | None = None,
 ) -> Rollouts:
     """Roll ``policy`` out for ``episodes`` episodes of ``task`` from reset seeds
-    ``seed .. seed + episodes - 1`` (one env, :func:`run_episodes`'s protocol) and return the
-    recorded features and targets (module docstring)."""
+    ``seed .. seed + episodes - 1`` (one env, :func:`run_episodes`'s protocol; episode ``i``
+    gets ``instructions[i % n]`` when given) and return the recorded features and targets
+    (module docstring)."""
     targets = task_targets(task)
     with ProbeRecorder(policy, task) as rec:
         results = run_episodes(
@@ -286,6 +288,7 @@ def record_rollouts(
             seed=seed,
             env_options=dict(env_options or {}),
             max_steps=max_steps,
+            instructions=instructions,
         )
     if [len(e) for e in rec.episodes] != [r.length for r in results]:
         raise RuntimeError("recorded steps do not match the rollouts' lengths")  # a bug
