@@ -12,7 +12,10 @@ its width option matched to GRUModule's parameter count (``param_budget``). Meas
   step on plain tensors;
 * ``recurrent_ms``: one recurrent-mode call over a ``[B, 1024]`` tensordict (one episode per
   row), ``("next", state)`` grids included (TorchRL's contract); ``recurrent_ms_no_grid``: the
-  same with ``next_state=False`` (MemoryCell only), which shows what the grid costs.
+  same with ``next_state=False`` (MemoryCell only), which shows what the grid costs;
+* ``<rule> compiled`` (``--compiled``, default on): the same cell with ``compile_step=True``
+  (its mixer step through ``torch.compile``; compiled in the warm-up round), step only, since
+  recurrent mode is not compiled.
 
 Timings are medians over rounds; in each round every module of a (width, batch) group runs
 once in turn, so load on a shared machine hits all alike. Writes
@@ -28,6 +31,7 @@ recurrent <= GRUModule's, attention recurrent <= 3x GRUModule's, SSM step at t=4
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import statistics
 import time
@@ -113,12 +117,23 @@ def recurrent_call(cell, seq: TensorDict, next_state: bool = True) -> Callable:
     return call
 
 
+def compiled_twins(cells: dict) -> dict:
+    """``"<rule> compiled"``: a copy of every MemoryCell with ``compile_step`` (same weights)."""
+    twins = {}
+    for name, cell in cells.items():
+        if isinstance(cell, MemoryCell):
+            twins[f"{name} compiled"] = copy.deepcopy(cell)
+            twins[f"{name} compiled"].compile_step = True
+    return twins
+
+
 def measure_group(cells: dict, width: int, batch: int, args) -> list[dict]:
     bare = torch.nn.GRUCell(width, width)
     x, h = torch.randn(batch, width), torch.randn(batch, width)
     steps = {"nn.GRUCell": lambda: bare(x, h)}
+    stepped = {**cells, **(compiled_twins(cells) if args.compiled else {})}
     for t in (10, args.long_t):
-        for name, cell in cells.items():
+        for name, cell in stepped.items():
             td = step_input(cell, batch, t)
             steps[f"{name}@{t}"] = lambda cell=cell, td=td: cell(td)
     step = interleaved_medians(steps, args.rounds, args.calls)
@@ -140,10 +155,13 @@ def measure_group(cells: dict, width: int, batch: int, args) -> list[dict]:
             step_us_t10=1e6 * step["nn.GRUCell"],
         )
     ]
-    for name, cell in cells.items():
+    for name, cell in stepped.items():
         row = dict(module=name, width=width, batch=batch, params=count_parameters(cell))
         for t in (10, args.long_t):
             row[f"step_us_t{t}"] = 1e6 * step[f"{name}@{t}"]
+        if name not in cells:  # a compiled twin: recurrent mode is the eager cell's
+            rows.append(row)
+            continue
         if name in too_big:
             row["recurrent_skipped"] = f"next-state grid of {grid_gb(cell, batch, args.T):.1f} GB"
         else:
@@ -169,6 +187,10 @@ def check_targets(rows: list[dict], long_t: int) -> list[dict]:
             out.append(dict(target=f"{target}, {at}", value=value, bound=bound, met=value <= bound))
 
         for rule in SSM:
+            twin = group.get(f"{rule} compiled")
+            if twin is not None:
+                add(f"{rule} compiled step / GRUModule", twin["step_us_t10"] / gru["step_us_t10"],
+                    0.5 if rule == "mamba2" else 1.0)  # fmt: skip
             if rule in group:
                 r = group[rule]
                 add(f"{rule} step / GRUModule", r["step_us_t10"] / gru["step_us_t10"],
@@ -198,12 +220,18 @@ def main() -> None:
     p.add_argument("--long-t", type=int, default=4000)
     p.add_argument("--T", type=int, default=1024)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--compiled",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also step every rule with compile_step (rows '<rule> compiled')",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rows = []
     print(
-        f"{'module':<18}{'W':>5}{'B':>4}{'params':>9}{'step us':>9}{'t=' + str(args.long_t):>9}"
+        f"{'module':<26}{'W':>5}{'B':>4}{'params':>9}{'step us':>9}{'t=' + str(args.long_t):>9}"
         f"{'T=' + str(args.T) + ' ms':>11}{'no grid':>9}"
     )
     with torch.no_grad():
@@ -221,7 +249,7 @@ def main() -> None:
                 rows += group
                 for r in group:
                     print(
-                        f"{r['module']:<18}{width:>5}{batch:>4}{r['params']:>9,}"
+                        f"{r['module']:<26}{width:>5}{batch:>4}{r['params']:>9,}"
                         f"{cell_text(r, 'step_us_t10', '>9.0f'):>9}"
                         f"{cell_text(r, f'step_us_t{args.long_t}', '>9.0f'):>9}"
                         f"{cell_text(r, 'recurrent_ms', '>11.1f'):>11}"

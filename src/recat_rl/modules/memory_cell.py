@@ -94,6 +94,12 @@ class MemoryCell(RecurrentModule):
             RecurrentModule`. Without ``next_state``, rows whose inner ``is_init`` steps store
             zeros (collector batches) also run as one scan with resets instead of one scan per
             piece length.
+        compile_step: run the mixer's step (sequential mode: collectors, inference) through
+            ``torch.compile`` (inductor, one graph, automatic dynamic shapes; also settable).
+            Off by default: the first calls compile (seconds per batch size and grad mode),
+            and a step that cannot be one graph raises there. The compiled graph is the
+            mixer class's: cells of one rule and layout share it. Recurrent mode (the chunked
+            scan) is not compiled. Speed: ``benchmarks/memory_cells.py``'s ``compiled`` rows.
         **options: mixer options (``d_state``, ``num_heads``, ``param_budget`` ...); those not
             given take :func:`cell_defaults`, not the mixer's own (language-model) defaults. A
             ``param_budget`` counts the cell's parameters, the start token included.
@@ -111,6 +117,7 @@ class MemoryCell(RecurrentModule):
         start_token: bool = True,
         strict: bool = False,
         next_state: bool = True,
+        compile_step: bool = False,
         **options,
     ) -> None:
         if isinstance(rule, Mixer):
@@ -140,6 +147,7 @@ class MemoryCell(RecurrentModule):
             next_state=next_state,
         )
         self.mixer = mixer
+        self.compile_step = compile_step
         self.start_token = torch.nn.Parameter(torch.zeros(mixer.d_model)) if start_token else None
         self._mixer_keys = dict(zip(list(self._state_specs)[: len(shapes)], shapes, strict=True))
         self.in_key, self.out_key = in_key, out_key
@@ -164,10 +172,25 @@ class MemoryCell(RecurrentModule):
             fresh = torch.cat([fresh.unsqueeze(1), later.to(x.dtype)], dim=1)
         return x + fresh * self.start_token, {self._started_key: torch.ones_like(started)}
 
+    def _mixer_step(self):
+        """The mixer's ``step_entries``, compiled on first use with ``compile_step``."""
+        if not self.compile_step:
+            return self.mixer.step_entries
+        compiled = self.__dict__.get("_compiled_step")
+        if compiled is None:
+            compiled = torch.compile(self.mixer.step_entries, fullgraph=True)
+            self.__dict__["_compiled_step"] = compiled
+        return compiled
+
+    def __getstate__(self) -> dict:
+        state = dict(super().__getstate__())  # copies and pickles compile again when used
+        state.pop("_compiled_step", None)
+        return state
+
     def step(self, inputs: Tensors, state: Tensors) -> tuple[Tensors, Tensors]:
         """The mixer's step (:meth:`~recat_rl.nn.mixers.base.Mixer.step_entries`)."""
         x, started = self._with_start(inputs[self.in_key], state)
-        y, new = self.mixer.step_entries(x, {m: state[k] for k, m in self._mixer_keys.items()})
+        y, new = self._mixer_step()(x, {m: state[k] for k, m in self._mixer_keys.items()})
         return {self.out_key: y}, {**{k: new[m] for k, m in self._mixer_keys.items()}, **started}
 
     def sequence(

@@ -304,9 +304,10 @@ def causal_attention_step(
     pos, length = cache.pos + 1, (cache.length + 1).clamp(max=L)
     valid = _age(pos, L) < length.unsqueeze(1)  # [B, L]
     keys, values = new_k, new_v
-    if q.device.type == "cpu":
+    if q.device.type == "cpu" and not torch.compiler.is_compiling():
         # a row's valid slots lie below min(pos, L) unless it holds more entries than steps:
-        # attend over that prefix only (one host read; cost then grows with the episode)
+        # attend over that prefix only (one host read; cost then grows with the episode). A
+        # compiled step (no host read in a graph) attends over all L slots, masked alike.
         n = min(L, int(torch.where(length > pos, L, pos).max()))
         keys, values, valid = new_k[:, :n], new_v[:, :n], valid[:, :n]
     o = F.scaled_dot_product_attention(
