@@ -58,6 +58,10 @@ VARIANTS = {
     "mamba3_nostart": ("mamba3", dict(start_token=False)),
     "mamba2_lm": ("mamba2", dict(d_state=128, head_dim=64, expand=2)),
     "mamba3_narrow": ("mamba3", dict(d_state=16, head_dim=32, expand=1)),
+    **{
+        f"{rule}_compiled": (rule, dict(compile_step=True))  # the collector's step compiled
+        for rule in ("mamba2", "mamba3", "gated_deltanet", "gated_deltanet2")
+    },
 }
 """Ablations: name -> (rule, the cell options that differ from the library's defaults)"""
 
