@@ -13,8 +13,9 @@ def test_the_code_version_is_the_checkout_commit_and_says_dirty(tmp_path):
     ).stdout.strip()
     version = machine()["code"]
     assert version == code_version() and version.split("-")[0] == head[:12]
+    status = ["status", "--porcelain", "--untracked-files=no", "--", ".", ":!benchmarks/results"]
     clean = subprocess.run(
-        ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        ["git", "-C", str(root), *status],
         capture_output=True,
         text=True,
         check=True,
@@ -26,11 +27,15 @@ def test_the_code_version_is_the_checkout_commit_and_says_dirty(tmp_path):
     git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
     subprocess.run([*git, "init", "-q"], check=True)
     (repo / "f.txt").write_text("a")
-    subprocess.run([*git, "add", "f.txt"], check=True)
+    (repo / "benchmarks" / "results").mkdir(parents=True)
+    (repo / "benchmarks" / "results" / "r.json").write_text("{}")
+    subprocess.run([*git, "add", "."], check=True)
     subprocess.run([*git, "commit", "-qm", "one"], check=True)
     assert not code_version(repo).endswith("-dirty")
+    (repo / "benchmarks" / "results" / "r.json").write_text('{"new": 1}')
+    assert not code_version(repo / "benchmarks").endswith("-dirty")  # an output, not code
     (repo / "f.txt").write_text("b")
-    assert code_version(repo).endswith("-dirty")
+    assert code_version(repo / "benchmarks").endswith("-dirty")
 
 
 def test_outside_a_checkout_the_code_version_is_none(tmp_path):

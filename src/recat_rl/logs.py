@@ -44,8 +44,9 @@ def quiet_torchrl() -> Iterator[None]:
 
 def code_version(path: str | os.PathLike | None = None) -> str | None:
     """The commit of the git checkout holding ``path`` (default: the ``recat_rl`` source), its
-    first 12 hex digits, with ``-dirty`` when tracked files have uncommitted changes; ``None``
-    outside a git checkout (an installed wheel) or without git."""
+    first 12 hex digits, with ``-dirty`` when tracked files other than the benchmarks' outputs
+    (``benchmarks/results/``) have uncommitted changes; ``None`` outside a git checkout (an
+    installed wheel) or without git."""
     where = str(Path(__file__).parent if path is None else path)
 
     def git(*args: str) -> str | None:
@@ -60,7 +61,10 @@ def code_version(path: str | os.PathLike | None = None) -> str | None:
     commit = git("rev-parse", "--short=12", "HEAD")
     if not commit:
         return None
-    dirty = git("status", "--porcelain", "--untracked-files=no")
+    dirty = git(
+        "status", "--porcelain", "--untracked-files=no", "--",
+        ":(top)", ":(top,exclude)benchmarks/results",
+    )  # fmt: skip
     return f"{commit}-dirty" if dirty else commit
 
 
