@@ -451,12 +451,11 @@ ABLATIONS = (
     "dstate64",
     "dstate128",
     "depth2",
-    "no_memory",
 )
 """The paper's ablations (:data:`~recat_rl.training.methods.METHODS`): the hybrid memory
 (``recat``) against recurrent-only and attention-only memory, the update rule at matched
-parameters, the state size (the tiny preset's is 16), the depth (2 blocks instead of 6), and
-the memoryless floor."""
+parameters, the state size (the tiny preset's is 16) and the depth (2 blocks instead of 6).
+The memoryless floor is the demo's and the table's ``no_memory``."""
 ABLATION_PROFILES: dict[str, StudyConfig] = {
     # 2 CPU cores: the demo's recipe (count, 40 demos, 3,000 steps, 20 rollouts) per ablation.
     "quick": dataclasses.replace(
