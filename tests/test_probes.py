@@ -97,6 +97,26 @@ def test_probe_rollouts_cycle_the_instructions_of_the_demonstrations(run, tmp_pa
     assert "instruction" not in count["env_options"]
 
 
+def test_a_run_trained_with_relative_paths_finds_its_data_from_any_directory(
+    run, tmp_path, monkeypatch
+):
+    """A study writes ``data`` and ``out_dir`` relative to the folder it ran in; the probe
+    resolves ``data`` against the run folder less ``out_dir``, not the working directory."""
+    import shutil
+
+    from recat_rl.evaluation.probe_cli import demonstrations
+
+    study = tmp_path / "study"
+    shutil.copytree(run.parent / "demos", study / "runs" / "s" / "count" / "demos")
+    moved = study / "runs" / "s" / "count" / "recat"
+    moved.mkdir()
+    config = json.loads((run / "run_config.json").read_text())
+    config["data"], config["train"]["out_dir"] = "runs/s/count/demos", "runs/s/count/recat"
+    (moved / "run_config.json").write_text(json.dumps(config))
+    monkeypatch.chdir(tmp_path)  # not the study's folder
+    assert demonstrations(str(moved), None)["task"] == "count"
+
+
 def _synthetic_count(rng: np.random.Generator, episodes: int = 24):
     """Episodes of 3 scoop cycles of random lengths, the count being the cycle index. ``z``
     holds the phase within the cycle (the same in every cycle) with noise, and a clock private to

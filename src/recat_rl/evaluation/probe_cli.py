@@ -96,13 +96,38 @@ class ProbeConfig:
     """use the EMA weights when the checkpoint has them"""
 
 
+def recorded_data(run: Path, config: dict[str, Any]) -> Path:
+    """The run's demonstrations folder, from its run config's ``data``. A relative path is
+    relative to the folder the training ran in: the run folder less its recorded ``out_dir``
+    (so the probe finds the data from any working directory); the working directory when the
+    run folder has been moved or renamed since.
+
+    Examples:
+        >>> cfg = {"data": "runs/s/count/demos", "train": {"out_dir": "runs/s/count/recat"}}
+        >>> recorded_data(Path("/work/runs/s/count/recat"), cfg).as_posix()
+        '/work/runs/s/count/demos'
+        >>> recorded_data(Path("/elsewhere/recat_v2"), cfg).as_posix()
+        'runs/s/count/demos'
+    """
+    data = Path(config["data"])
+    out_dir = Path(config.get("train", {}).get("out_dir", ""))
+    if data.is_absolute() or out_dir.is_absolute() or not out_dir.parts:
+        return data
+    run = run.absolute()
+    if run.parts[-len(out_dir.parts) :] != out_dir.parts:
+        return data
+    return Path(*run.parts[: -len(out_dir.parts)]) / data
+
+
 def demonstrations(checkpoint: str, data: str | None) -> dict[str, Any]:
-    """The manifest of the checkpoint's demonstrations (``data``, else its run config's)."""
+    """The manifest of the checkpoint's demonstrations (``data``, else its run config's, see
+    :func:`recorded_data`)."""
     if data is None:
-        config = _run_dir(Path(checkpoint)) / "run_config.json"
+        run = _run_dir(Path(checkpoint))
+        config = run / "run_config.json"
         if not config.exists():
             raise FileNotFoundError(f"checkpoint: {config} not found; give --data")
-        data = json.loads(config.read_text())["data"]
+        data = recorded_data(run, json.loads(config.read_text()))
     manifest = read_manifest(data)
     if manifest is None:
         raise FileNotFoundError(f"data: no dataset manifest in {data} (give --data)")
