@@ -69,6 +69,7 @@ def test_the_compiled_step_gives_the_eager_gradients():
         cell.compile_step = compiled
         steps(cell)[0].square().sum().backward()
         grads.append({n: p.grad.clone() for n, p in cell.named_parameters()})
+    assert "_compiled_step" in cell.__dict__  # the second pass ran compiled
     for name, grad in grads[0].items():
         torch.testing.assert_close(grads[1][name], grad, rtol=1e-4, atol=1e-5, msg=name)
 
