@@ -313,3 +313,33 @@ def test_mixer_bad_input(cls):
         mixer(x, TensorDict({"ssm": mixer.init_state(2)["ssm"]}, batch_size=[2]))
     with pytest.raises(ValueError, match="^expand_v"):
         cls(D, num_heads=2, head_dim=3, expand_v=0.5)
+
+
+@pytest.mark.parametrize("rule", ["mamba2", "mamba3", "gated_deltanet", "gated_deltanet2"])
+def test_chunk_size_none_is_the_torch_kernels_default(rule):
+    """A mixer built without ``chunk_size`` runs the torch kernels in chunks of
+    ``TORCH_CHUNK_SIZE``: the same floats as asking for that size, other floats than chunks of 8
+    (so the default is really used); a bad size fails at construction, naming the option."""
+    from recat_rl.nn import build_mixer, mixer_class
+    from recat_rl.ops._checks import TORCH_CHUNK_SIZE
+
+    torch.manual_seed(0)
+    opts = mixer_class(rule).example_options_at(32)
+    default = build_mixer(rule, 32, **opts)
+    assert default.chunk_size is None
+    sized = {c: build_mixer(rule, 32, **opts, chunk_size=c) for c in (TORCH_CHUNK_SIZE, 8)}
+    for m in sized.values():
+        m.load_state_dict(default.state_dict())
+    x = torch.randn(2, 3 * TORCH_CHUNK_SIZE - 5, 32)
+    reset = torch.zeros(2, x.shape[1], dtype=torch.bool)
+    reset[1, 40] = True
+    with torch.no_grad():
+        y = default(x, reset=reset)[0]
+        assert torch.equal(y, sized[TORCH_CHUNK_SIZE](x, reset=reset)[0])
+        y8 = sized[8](x, reset=reset)[0]
+    assert not torch.equal(y, y8) and torch.allclose(y, y8, atol=1e-4)
+    for bad in (0, True, 2.0):
+        with pytest.raises(ValueError, match="^chunk_size: expected a positive int"):
+            build_mixer(rule, 32, **opts, chunk_size=bad)
+        with pytest.raises(ValueError, match="^chunk_size: expected a positive int or None"):
+            mixer_class(rule)(32, **opts, chunk_size=bad)

@@ -111,7 +111,7 @@ def test_mamba3_layer_with_a_bad_step(value):
 
 
 def test_chunked_scan_compiles_to_one_graph():
-    """The finite fast path (an ``any()`` and a branch) stays out of ``torch.compile``'s trace:
+    """The finite fast path (a host read and a branch) stays out of ``torch.compile``'s trace:
     the chunked scan is one graph (``fullgraph=True`` raises on a break) and gives the eager
     result."""
     from recat_rl.ops.decay_scan import decay_scan_chunked
@@ -124,3 +124,29 @@ def test_chunked_scan_compiles_to_one_graph():
     y_eager, h_eager = decay_scan_chunked(q, k, v, log_a, chunk_size=4)
     torch.testing.assert_close(y, y_eager)
     torch.testing.assert_close(h, h_eager)
+
+
+def test_finite_check_reads_no_step_mask_on_a_clean_call():
+    """A clean call is decided from per-tensor sums: no ``[B, T, H]`` mask is built, yet ``bad``
+    is still there for a kernel that reads it (all False)."""
+    from recat_rl.ops.nonfinite import FiniteInputs
+
+    x = torch.randn(2, 5, 3, 4)
+    fin = FiniteInputs((x,), None, None)
+    assert fin.clean and fin._bad is None
+    assert fin.inputs[0] is x
+    assert fin.bad.shape == (2, 5, 3) and not fin.bad.any()
+
+
+def test_finite_inputs_whose_sum_overflows_take_the_exact_path():
+    """Finite entries whose float64 sum overflows are not taken for bad ones: the call takes the
+    masking path, masks nothing and returns the values unchanged."""
+    from recat_rl.ops.nonfinite import FiniteInputs, all_finite
+
+    x = torch.full((1, 4, 1), 1e308, dtype=torch.float64)
+    assert not all_finite(x)  # the sum is inf although every entry is finite
+    fin = FiniteInputs((x,), None, None)
+    assert not fin.clean and not fin.bad.any()
+    assert torch.equal(fin.inputs[0], x)
+    y, s = fin.finish(fin.inputs[0], torch.zeros(1, 1))
+    assert torch.equal(y, x) and torch.isfinite(s).all()

@@ -42,6 +42,33 @@ def check_reset(reset: torch.Tensor | None, batch: int, time: int) -> None:
         raise ValueError(f"reset: expected dtype torch.bool, got {reset.dtype}")
 
 
+TORCH_CHUNK_SIZE = 32
+"""Steps per chunk of the torch kernels when a caller leaves ``chunk_size=None``. On a CPU,
+chunks of 32 ran forward + backward fastest, or close to the fastest size, for every rule at
+the PPO-minibatch, GAE-batch and 1,024-step shapes, and faster than the official 64 everywhere
+but one (``benchmarks/chunk_size.py``, ``benchmarks/results/chunk_size.json``). The fast backends
+keep their own default."""
+
+
+def check_chunk_size(chunk_size: int | None) -> None:
+    """``chunk_size`` must be a positive int, or ``None`` (the kernel's own)."""
+    if chunk_size is None:
+        return
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size: expected a positive int or None, got {chunk_size!r}")
+
+
+def chunk_size_or_default(chunk_size: int | None) -> int:
+    """``chunk_size`` checked, or :data:`TORCH_CHUNK_SIZE` for ``None``.
+
+    Examples:
+        >>> chunk_size_or_default(None), chunk_size_or_default(8)
+        (32, 8)
+    """
+    check_chunk_size(chunk_size)
+    return TORCH_CHUNK_SIZE if chunk_size is None else chunk_size
+
+
 def segment_ids(reset: torch.Tensor | None, batch: int, time: int, device) -> torch.Tensor:
     """Episode index of every step: ``seg[b, t]`` = number of resets in ``[0, t]``.
 

@@ -42,7 +42,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from recat_rl.ops._checks import check_reset, check_shape, segment_ids
+from recat_rl.ops._checks import check_reset, check_shape, chunk_size_or_default, segment_ids
 from recat_rl.ops.nonfinite import FiniteInputs
 from recat_rl.ops.precision import compute_dtype
 
@@ -84,17 +84,17 @@ def decay_scan_chunked(
     *,
     state: torch.Tensor | None = None,
     reset: torch.Tensor | None = None,
-    chunk_size: int = 64,
+    chunk_size: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Whole sequence: ``q, k [B,T,H,N]``, ``v [B,T,H,P]``, ``log_a [B,T,H]``, ``reset [B,T]``.
+    """Whole sequence: ``q, k [B,T,H,N]``, ``v [B,T,H,P]``, ``log_a [B,T,H]``, ``reset [B,T]``;
+    ``chunk_size`` steps per chunk (``None``: :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE`).
 
     Returns ``y [B,T,H,P]`` (dtype of ``v``) and the final state ``[B,H,P,N]`` (float32 or
     float64). Non-finite inputs spoil only their own episode from their step on.
     """
     Bsz, T, _ = _check(q, k, v, log_a, state, time_axis=True)
     check_reset(reset, Bsz, T)
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size: expected >= 1, got {chunk_size}")
+    chunk_size = chunk_size_or_default(chunk_size)
     fin = FiniteInputs((q, k, v, log_a), None if state is None else (state,), reset)
     state = None if state is None else fin.states[0]
     y, h = decay_scan_finite(*fin.inputs, state=state, reset=reset, chunk_size=chunk_size)

@@ -56,7 +56,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from recat_rl.ops._checks import check_reset, check_shape, segment_ids
+from recat_rl.ops._checks import check_reset, check_shape, chunk_size_or_default, segment_ids
 from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.nonfinite import FiniteInputs
 from recat_rl.ops.precision import compute_dtype
@@ -129,12 +129,6 @@ def pass_states(
     return torch.stack(outs, dim=2), S
 
 
-def check_chunk_size(chunk_size: int) -> None:
-    """``chunk_size`` must be a positive int."""
-    if not isinstance(chunk_size, int) or chunk_size < 1:
-        raise ValueError(f"chunk_size: expected a positive int, got {chunk_size!r}")
-
-
 def _check_args(q, k, v, log_alpha, beta, state, lead: tuple[str, ...]) -> None:
     """Shapes ``[*lead, H, K]`` etc.; ``lead`` is ``("B", "T")`` (chunked) or ``("B",)`` (step)."""
     n = len(lead)
@@ -157,7 +151,7 @@ def gated_delta_rule_chunked(
     *,
     state: torch.Tensor | None = None,
     reset: torch.Tensor | None = None,
-    chunk_size: int = 64,
+    chunk_size: int | None = None,
     scale: float | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -170,7 +164,8 @@ def gated_delta_rule_chunked(
         beta: ``[B, T, H]`` in ``[0, 1]``.
         state: initial state ``[B, H, K, V]`` (zero if ``None``).
         reset: bool ``[B, T]``; the state is zeroed before step ``t`` where true.
-        chunk_size: steps per chunk; ``T`` need not be a multiple of it.
+        chunk_size: steps per chunk; ``T`` need not be a multiple of it (``None``: the
+            kernel's own, :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE` for torch).
         scale: output scale, default ``K ** -0.5``.
         backend: the kernel (:mod:`recat_rl.ops.backends`: ``"torch"``, ``"fla"``; default
             automatic).
@@ -183,7 +178,7 @@ def gated_delta_rule_chunked(
     B, T, H, K = q.shape
     V = v.shape[-1]
     check_reset(reset, B, T)
-    check_chunk_size(chunk_size)
+    torch_chunk = chunk_size_or_default(chunk_size)
     fast = fast_kernel("gated_deltanet", "chunked", backend, q)
     if fast is not None:
         return fast(
@@ -194,8 +189,8 @@ def gated_delta_rule_chunked(
     scale = K**-0.5 if scale is None else scale
     fin = FiniteInputs((q, k, v, log_alpha, beta), None if state is None else (state,), reset)
     S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else fin.states[0].to(ct)
-    q, k, v, la, b = (to_chunks(x, chunk_size, ct) for x in fin.inputs)
-    m = EpisodeMasks(reset, B, T, chunk_size, q.device)
+    q, k, v, la, b = (to_chunks(x, torch_chunk, ct) for x in fin.inputs)
+    m = EpisodeMasks(reset, B, T, torch_chunk, q.device)
 
     G = la.cumsum(-1)  # [B, H, N, C]
     D = masked_exp(G.unsqueeze(-1) - G.unsqueeze(-2), m.pair)  # e^{G_t - G_j}, j <= t

@@ -52,11 +52,10 @@ from __future__ import annotations
 
 import torch
 
-from recat_rl.ops._checks import check_reset, check_shape
+from recat_rl.ops._checks import check_reset, check_shape, chunk_size_or_default
 from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.gated_delta_rule import (
     EpisodeMasks,
-    check_chunk_size,
     from_chunks,
     masked_exp,
     pass_states,
@@ -123,7 +122,7 @@ def gated_delta_rule2_chunked(
     *,
     state: torch.Tensor | None = None,
     reset: torch.Tensor | None = None,
-    chunk_size: int = 64,
+    chunk_size: int | None = None,
     scale: float | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,7 +136,8 @@ def gated_delta_rule2_chunked(
         write: ``w [B, T, H, V]`` in ``[0, 1]``.
         state: initial state ``[B, H, K, V]`` (zero if ``None``).
         reset: bool ``[B, T]``; the state is zeroed before step ``t`` where true.
-        chunk_size: steps per chunk; ``T`` need not be a multiple of it.
+        chunk_size: steps per chunk; ``T`` need not be a multiple of it (``None``: the
+            kernel's own, :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE` for torch).
         scale: output scale, default ``K ** -0.5``.
         backend: the kernel (:mod:`recat_rl.ops.backends`: ``"torch"``, ``"fla"``; default
             automatic).
@@ -150,7 +150,7 @@ def gated_delta_rule2_chunked(
     B, T, H, K = q.shape
     V = v.shape[-1]
     check_reset(reset, B, T)
-    check_chunk_size(chunk_size)
+    torch_chunk = chunk_size_or_default(chunk_size)
     fast = fast_kernel("gated_deltanet2", "chunked", backend, q)
     if fast is not None:
         return fast(
@@ -171,8 +171,8 @@ def gated_delta_rule2_chunked(
     scale = K**-0.5 if scale is None else scale
     fin = FiniteInputs(inputs, None if state is None else (state,), reset)
     S = q.new_zeros(B, H, K, V, dtype=ct) if state is None else fin.states[0].to(ct)
-    q, k, v, g, b, w = (to_chunks(x, chunk_size, ct) for x in fin.inputs)
-    m = EpisodeMasks(reset, B, T, chunk_size, q.device)
+    q, k, v, g, b, w = (to_chunks(x, torch_chunk, ct) for x in fin.inputs)
+    m = EpisodeMasks(reset, B, T, torch_chunk, q.device)
 
     G = g.cumsum(-2)  # [B, H, N, C, K]
     A, P = decayed_scores(torch.stack([b * k, q]), k, G, m.pair)

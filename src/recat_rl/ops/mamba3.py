@@ -71,7 +71,7 @@ from typing import NamedTuple
 
 import torch
 
-from recat_rl.ops._checks import check_reset, check_shape
+from recat_rl.ops._checks import check_reset, check_shape, chunk_size_or_default
 from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.decay_scan import decay_scan_finite
 from recat_rl.ops.nonfinite import FiniteInputs
@@ -229,12 +229,12 @@ def mamba3_chunked(
     D: torch.Tensor | None = None,
     state: Mamba3State | None = None,
     reset: torch.Tensor | None = None,
-    chunk_size: int = 64,
+    chunk_size: int | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, Mamba3State]:
     """Whole sequence: ``x [B,T,H,P]``, ``dt, A, trap [B,T,H]``, ``B, C [B,T,H,N]``,
     ``angles [B,T,H,S]``, ``D [H]``, ``state`` a :class:`Mamba3State` (zero if ``None``),
-    ``reset [B,T]`` bool.
+    ``reset [B,T]`` bool, ``chunk_size`` steps per chunk (``None``: the kernel's own).
 
     Returns ``y [B,T,H,P]`` in the dtype of ``x`` and the final state (float32, or float64).
     """
@@ -242,8 +242,7 @@ def mamba3_chunked(
     Bsz, T, H, P = x.shape
     N, S = B.shape[-1], angles.shape[-1]
     check_reset(reset, Bsz, T)
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size: expected >= 1, got {chunk_size}")
+    torch_chunk = chunk_size_or_default(chunk_size)  # checked before any kernel runs
     fast = fast_kernel("mamba3", "chunked", backend, x)
     if fast is not None:
         kw = dict(D=D, state=state, reset=reset, chunk_size=chunk_size)
@@ -274,7 +273,7 @@ def mamba3_chunked(
         A * dt,
         state=h0,
         reset=reset,
-        chunk_size=chunk_size,
+        chunk_size=torch_chunk,
     )
     y = y - (ahead * (C * B).sum(-1))[..., None] * xs
     if D is not None:

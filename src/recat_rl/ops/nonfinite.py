@@ -17,10 +17,11 @@ chunked form is NaN throughout, where the step form may stay finite for some inp
 non-finite ``q`` only spoils its own step): the chunked form never hides a non-finite value.
 A ``-inf`` log decay counts as non-finite.
 
-:class:`FiniteInputs` does the three for a kernel; when every input and state is finite (one
-``any()`` per call, a device sync on GPU; not under ``torch.compile`` or ``torch.func``
-transforms, where a data-dependent branch would break the graph or fail) it passes them
-through untouched and adds nothing to the autograd graph.
+:class:`FiniteInputs` does the three for a kernel; when every input and state is finite
+(:func:`all_finite`: one float64 sum per tensor and one host read per call, a device sync on
+GPU; not under ``torch.compile`` or ``torch.func`` transforms, where a data-dependent branch
+would break the graph or fail) it passes them through untouched and adds nothing to the
+autograd graph.
 
 Examples:
     >>> import torch
@@ -56,6 +57,21 @@ def bad_state(*states: torch.Tensor) -> torch.Tensor:
         b = ~torch.isfinite(s).flatten(2).all(-1)
         bad = b if bad is None else bad | b
     return bad
+
+
+def all_finite(*tensors: torch.Tensor) -> bool:
+    """Every entry of every tensor is finite: one float64 sum per tensor and one host read.
+
+    A sum is finite only if every entry is (a NaN or an infinity makes it non-finite); a sum of
+    finite entries that overflows float64 would only send the caller down its exact, slower path.
+    Cheaper than an elementwise ``isfinite`` (no boolean temporaries).
+
+    Examples:
+        >>> all_finite(torch.ones(3), torch.zeros(2, 2)), all_finite(torch.tensor([1.0, float("nan")]))
+        (True, False)
+    """
+    sums = torch.stack([t.detach().sum(dtype=torch.float64) for t in tensors])
+    return bool(sums.isfinite().all())
 
 
 def _under_functorch(t: torch.Tensor) -> bool:
@@ -123,17 +139,24 @@ class FiniteInputs:
         states: tuple[torch.Tensor, ...] | None,
         reset: torch.Tensor | None,
     ) -> None:
-        self.bad, self.reset = bad_steps(*inputs), reset
-        self.state_bad = None if states is None else bad_state(*states)
-        traced = torch.compiler.is_compiling() or _under_functorch(self.bad)
-        self.clean = not traced and not bool(
-            self.bad.any() or (states is not None and self.state_bad.any())
-        )
+        self.reset, self._given, self._bad = reset, tuple(inputs), None
+        every = (*inputs, *(states or ()))
+        traced = torch.compiler.is_compiling() or any(_under_functorch(t) for t in every)
+        self.clean = not traced and all_finite(*every)
         if self.clean:  # the common case: no masking ops on the autograd graph
             self.inputs, self.states = tuple(inputs), None if states is None else tuple(states)
             return
+        self.state_bad = None if states is None else bad_state(*states)
         self.inputs = tuple(zero_bad(t, self.bad) for t in inputs)
         self.states = None if states is None else tuple(zero_bad(s, self.state_bad) for s in states)
+
+    @property
+    def bad(self) -> torch.Tensor:
+        """``[B, T, H]`` bool: the steps with a non-finite input (computed when first read; a
+        clean call never needs it)."""
+        if self._bad is None:
+            self._bad = bad_steps(*self._given)
+        return self._bad
 
     def finish(self, y: torch.Tensor, *final: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``y [B, T, H, ...]`` and the final states ``[B, H, ...]``, NaN where reached."""

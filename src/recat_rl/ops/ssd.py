@@ -57,10 +57,12 @@ def ssd_chunked(
     D: torch.Tensor | None = None,
     state: torch.Tensor | None = None,
     reset: torch.Tensor | None = None,
-    chunk_size: int = 64,
+    chunk_size: int | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``x [B,T,H,P]``, ``dt [B,T,H]``, ``A [H]``, ``B, C [B,T,H,N]``, ``D [H]``, ``state [B,H,P,N]``."""
+    """``x [B,T,H,P]``, ``dt [B,T,H]``, ``A [H]``, ``B, C [B,T,H,N]``, ``D [H]``, ``state [B,H,P,N]``;
+    ``chunk_size=None``: the kernel's own (the torch kernel's
+    :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE`, the fast backend's default)."""
     _check_ssd(x, dt, A, D, time_axis=True)
     fast = fast_kernel("mamba2", "chunked", backend, x)
     if fast is not None:

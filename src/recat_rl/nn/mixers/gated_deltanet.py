@@ -48,11 +48,8 @@ from torch import nn
 from recat_rl.nn.mixers.base import Mixer, StateShapes
 from recat_rl.nn.mixers.conv import ShortConv
 from recat_rl.nn.mixers.norm import GatedRMSNorm
-from recat_rl.ops.gated_delta_rule import (
-    check_chunk_size,
-    gated_delta_rule_chunked,
-    gated_delta_rule_step,
-)
+from recat_rl.ops._checks import check_chunk_size
+from recat_rl.ops.gated_delta_rule import gated_delta_rule_chunked, gated_delta_rule_step
 from recat_rl.ops.precision import compute_dtype
 
 QK_NORM_EPS = 1e-6
@@ -95,7 +92,7 @@ class DeltaMixerBase(Mixer):
         head_dim: int | None = None,
         expand_v: float = 1.0,
         conv_size: int = 4,
-        chunk_size: int = 64,
+        chunk_size: int | None = None,
         norm_eps: float = 1e-6,
     ) -> None:
         super().__init__(d_model)

@@ -28,6 +28,7 @@ from torch import nn
 from recat_rl.nn.mixers.base import Mixer, StateShapes
 from recat_rl.nn.mixers.conv import ShortConv
 from recat_rl.nn.mixers.norm import GatedRMSNorm
+from recat_rl.ops._checks import check_chunk_size
 from recat_rl.ops.ssd import ssd_chunked
 
 
@@ -72,11 +73,12 @@ class Mamba2(Mixer):
         expand: int = 2,
         n_groups: int = 1,
         conv_size: int = 4,
-        chunk_size: int = 64,
+        chunk_size: int | None = None,
         bias: bool = False,
     ) -> None:
         super().__init__(d_model)
         d_inner = inner_width(d_model, d_inner, expand, head_dim)
+        check_chunk_size(chunk_size)
         self.d_state, self.head_dim, self.d_inner = d_state, head_dim, d_inner
         self.n_heads, self.n_groups, self.chunk_size = d_inner // head_dim, n_groups, chunk_size
         if self.n_heads % n_groups:

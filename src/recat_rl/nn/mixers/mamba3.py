@@ -47,6 +47,7 @@ from torch import nn
 
 from recat_rl.nn.mixers.base import Mixer, StateShapes
 from recat_rl.nn.mixers.mamba2 import head_multiples, init_dt_bias, inner_width
+from recat_rl.ops._checks import check_chunk_size
 from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.mamba3 import (
     Mamba3State,
@@ -109,12 +110,13 @@ class Mamba3(Mixer):
         A_floor: float = 1e-4,
         dt_min: float = 1e-3,
         dt_max: float = 0.1,
-        chunk_size: int = 64,
+        chunk_size: int | None = None,
         bias: bool = False,
         backend: str | None = None,
     ) -> None:
         super().__init__(d_model)
         d_inner = inner_width(d_model, d_inner, expand, head_dim)
+        check_chunk_size(chunk_size)
         if d_state < 1 or d_state % 2:
             raise ValueError(f"d_state: expected a positive even number, got {d_state}")
         if A_floor <= 0:

@@ -41,7 +41,7 @@ def _packed(kernel, inputs, h0, reset, **kw):
     return vl.unpack(o), vl.final(ht)
 
 
-def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size=64):
+def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size=None):
     """:func:`recat_rl.ops.ssd.ssd_chunked` on ``chunk_simple_gla`` (q=C, k=B, v=dt x, g=dt A)."""
     from fla.ops.simple_gla import chunk_simple_gla
 
@@ -72,7 +72,7 @@ def mamba2_step(x, dt, A, B, C, state, *, D=None):
 
 
 def gated_deltanet_chunked(
-    q, k, v, log_alpha, beta, *, state=None, reset=None, chunk_size=64, scale=None
+    q, k, v, log_alpha, beta, *, state=None, reset=None, chunk_size=None, scale=None
 ):
     """:func:`recat_rl.ops.gated_delta_rule.gated_delta_rule_chunked` on ``chunk_gated_delta_rule``."""
     from fla.ops.gated_delta_rule import chunk_gated_delta_rule
@@ -101,7 +101,7 @@ def gated_deltanet_step(q, k, v, log_alpha, beta, state, *, scale=None):
 
 
 def gated_deltanet2_chunked(
-    q, k, v, log_decay, erase, write, *, state=None, reset=None, chunk_size=64, scale=None
+    q, k, v, log_decay, erase, write, *, state=None, reset=None, chunk_size=None, scale=None
 ):
     """:func:`recat_rl.ops.gated_delta_rule2.gated_delta_rule2_chunked` on ``chunk_gdn2``."""
     from fla.ops.gdn2 import chunk_gdn2

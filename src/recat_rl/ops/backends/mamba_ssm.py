@@ -25,8 +25,11 @@ from recat_rl.ops.backends.varlen import Varlen
 from recat_rl.ops.mamba3 import Mamba3State
 from recat_rl.ops.nonfinite import FiniteInputs, zero_bad
 
+CHUNK_SIZE = 64
+"""steps per chunk when the caller leaves ``chunk_size=None`` (the torch kernels' default differs)"""
 
-def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size=64):
+
+def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size=None):
     """:func:`recat_rl.ops.ssd.ssd_chunked` on ``mamba_chunk_scan_combined``."""
     from mamba_ssm.ops.triton.ssd_combined import mamba_chunk_scan_combined
 
@@ -42,7 +45,7 @@ def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size
         seq_idx = segment_ids(reset, *reset.shape, reset.device).to(torch.int32)
     h0 = None if fin.states is None else fin.states[0].float()
     y, h = mamba_chunk_scan_combined(
-        x_, dt_, A.float(), B_, C_, chunk_size, D=D, initial_states=h0, seq_idx=seq_idx,
+        x_, dt_, A.float(), B_, C_, chunk_size or CHUNK_SIZE, D=D, initial_states=h0, seq_idx=seq_idx,
         return_final_states=True, **kw,
     )  # fmt: skip
     y, h = fin.finish(y, h)
@@ -67,7 +70,9 @@ def _heads_last(t: torch.Tensor) -> torch.Tensor:
     return t.transpose(1, 2).contiguous()
 
 
-def mamba3_chunked(x, dt, A, B, C, trap, angles, *, D=None, state=None, reset=None, chunk_size=64):
+def mamba3_chunked(
+    x, dt, A, B, C, trap, angles, *, D=None, state=None, reset=None, chunk_size=None
+):
     """:func:`recat_rl.ops.mamba3.mamba3_chunked` on ``mamba3_siso_combined``."""
     from mamba_ssm.ops.triton.mamba3.mamba3_siso_combined import mamba3_siso_combined
 
@@ -82,7 +87,7 @@ def mamba3_chunked(x, dt, A, B, C, trap, angles, *, D=None, state=None, reset=No
     zero_bias = torch.zeros(H, N, dtype=torch.float32, device=x.device)
     seq = dict(Q=C_, K=B_, V=x_, Angles=angles_.float())
     per_head = dict(ADT=(A_ * dt_).float(), DT=dt_.float(), Trap=trap_)
-    kw = dict(Q_bias=zero_bias, K_bias=zero_bias, D=D, Z=None, chunk_size=chunk_size)
+    kw = dict(Q_bias=zero_bias, K_bias=zero_bias, D=D, Z=None, chunk_size=chunk_size or CHUNK_SIZE)
     if reset is None:
         out = mamba3_siso_combined(
             **seq, **{k: _heads_last(v) for k, v in per_head.items()}, **kw,
