@@ -117,12 +117,17 @@ def test_the_quick_ablations_are_the_demos_recipe_with_every_ablation():
 
 
 def test_bench_ablations_writes_its_own_results(tmp_path, monkeypatch):
+    """A second seed goes to its own file (``--name``): neither the main table nor the first
+    seed's ablations are touched."""
     monkeypatch.chdir(tmp_path)
     tiny = ["--demos", "1", "--steps", "2", "--batch-size", "1", "--episodes", "1"]
     tiny += ["--num-envs", "1", "--max-steps", "4", "--image-size", "16", "--train-workers", "1"]
     args = ["bench", "ablations", "--quick", "--out", "run", "--methods", "recat", "depth2"]
-    assert main([*args, *tiny]) == 0
-    result = read_json("benchmarks/results/ablations.json")
+    assert main([*args, "--name", "ablations_seed1", "--seed", "1", *tiny]) == 0
+    assert not Path("benchmarks/results/ablations.json").exists()
+    result = read_json("benchmarks/results/ablations_seed1.json")
+    assert result["config"]["seed"] == 1
+    assert "(ablations_seed1.png)" in Path("benchmarks/results/ablations_seed1.md").read_text()
     assert result["profile"] == "quick" and result["config"]["tasks"] == ["count"]
     assert set(result["success"]) == {"recat", "depth2"}
     depth = {
@@ -131,3 +136,11 @@ def test_bench_ablations_writes_its_own_results(tmp_path, monkeypatch):
     }
     assert depth == {"recat": 6, "depth2": 2}
     assert not Path("benchmarks/results/table.json").exists()  # the main table stays as it was
+
+
+@pytest.mark.parametrize("bad", [["--name"], ["--name", "--seed"], ["--name=runs/x"]])
+def test_bench_refuses_a_results_name_that_is_not_a_stem(bad, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match="--name: expected a results file stem"):
+        main(["bench", "ablations", "--quick", *bad])
+    assert not Path("benchmarks").exists()

@@ -467,31 +467,55 @@ ABLATION_PROFILES: dict[str, StudyConfig] = {
 }  # fmt: skip
 
 
+def _results_name(argv: list[str], default: str) -> tuple[str, list[str]]:
+    """The ``--name NAME`` (or ``--name=NAME``) of ``argv`` and the rest of it.
+
+    Examples:
+        >>> _results_name(["--quick", "--name", "ablations_seed1", "--seed", "1"], "ablations")
+        ('ablations_seed1', ['--quick', '--seed', '1'])
+        >>> _results_name(["--name=x"], "table"), _results_name([], "table")
+        (('x', []), ('table', []))
+    """
+    rest, name, i = [], default, 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--name" or a.startswith("--name="):
+            value = a.partition("=")[2] if "=" in a else (argv[i + 1] if i + 1 < len(argv) else "")
+            if not value or value.startswith("-") or "/" in value:
+                raise SystemExit(f"--name: expected a results file stem like {default}_seed1")
+            name, i = value, i + (1 if "=" in a else 2)
+            continue
+        rest.append(a)
+        i += 1
+    return name, rest
+
+
 def _bench(argv: list[str] | None, name: str, profiles: dict[str, StudyConfig], doc: str) -> int:
     """The study of ``profiles["full"]`` (``profiles["quick"]`` with ``--quick``), any field
-    overridable, recorded to ``benchmarks/results/<name>.json`` and ``<name>.md``."""
+    overridable, recorded to ``benchmarks/results/<name>.json`` and ``<name>.md`` (``--name``
+    sets another stem, e.g. for a second seed beside the first)."""
     import tyro  # the CLI parser is only needed here
 
-    argv = list(argv or [])
+    stem, argv = _results_name(list(argv or []), name)
     profile = "quick" if "--quick" in argv else "full"
     argv = [a for a in argv if a != "--quick"]
     cfg = tyro.cli(
         StudyConfig,
         default=profiles[profile],
         args=argv,
-        prog=f"recat-rl bench {name} [--quick]",
+        prog=f"recat-rl bench {name} [--quick] [--name STEM]",
         description=doc,
     )
     result = run_study(cfg)
     path = Path("benchmarks/results")
     path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / f"{name}.json", {"machine": machine(), "profile": profile, **result})
+    write_json_atomic(path / f"{stem}.json", {"machine": machine(), "profile": profile, **result})
     table = (Path(cfg.out) / "table.md").read_text()
     figure = Path(cfg.out) / "comparison.png"
-    if figure.exists():  # beside the table, as <name>.png, so that its link works there too
-        write_atomic(path / f"{name}.png", lambda tmp: shutil.copyfile(figure, tmp))
-        table = table.replace(f"]({figure.name})", f"]({name}.png)")
-    write_text_atomic(path / f"{name}.md", table)
+    if figure.exists():  # beside the table, as <stem>.png, so that its link works there too
+        write_atomic(path / f"{stem}.png", lambda tmp: shutil.copyfile(figure, tmp))
+        table = table.replace(f"]({figure.name})", f"]({stem}.png)")
+    write_text_atomic(path / f"{stem}.md", table)
     return 0
 
 
