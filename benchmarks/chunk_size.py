@@ -85,7 +85,7 @@ def main() -> None:
             row = dict(case=name, **measure(rule, shape, args.sizes, args.repeats))
             rows.append(row)
             print(
-                f"{rule:<17}{str(shape):<11}"
+                f"{rule:<17}{shape!s:<11}"
                 + "".join(f"{row['median_ms'][str(c)]:>10.2f}" for c in args.sizes)
                 + f"   fastest L={row['fastest']}",
                 flush=True,

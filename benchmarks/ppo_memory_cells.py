@@ -12,8 +12,8 @@ layout at 128, 4 heads of 32 x 16 without expansion, against its default 16 head
 
 Per task and cell it reports the final return (mean return of the last 10% of training
 episodes) of each seed, their mean with a 95% t-interval over seeds, the frames/s (median over
-seeds) and its ratio to GRUModule's in the same run, the collection and update seconds; the
-learning curves go to ``ppo_memory_cells.png`` (mean over seeds of the episode return against
+seeds) and its ratio to GRUModule's in the same run, the collection and update seconds (and
+the update's seconds in GAE, ``gae_s``, for runs that recorded it); the learning curves go to ``ppo_memory_cells.png`` (mean over seeds of the episode return against
 frames, binned). Runs go round-robin over seeds (seed 0 of every cell, then seed 1 ...), two
 processes at a time by default (``--workers``), one thread each, so that load hits every cell
 alike. The JSON is rewritten after every run; a killed benchmark rerun with the same arguments
@@ -114,6 +114,9 @@ def summarize(runs: list[dict]) -> list[dict]:
                     frames_per_s_vs_gru=fps / med(gru) if gru else None,
                     collect_s_median=med(r["collect_s"] for r in rs),
                     update_s_median=med(r["update_s"] for r in rs),
+                    gae_s_median=med(r["gae_s"] for r in rs)
+                    if all("gae_s" in r for r in rs)
+                    else None,
                 )
             )
     return rows

@@ -228,7 +228,8 @@ def train(
 ) -> dict:
     """Train one agent. Returns its memory's parameter count, the mean return of the last 10%
     of training episodes, the greedy return (cue recall), frames/s with the collection and
-    update seconds, and the learning curve ``[(frames, episode return), ...]``."""
+    update seconds (``gae_s``: the part of the update spent in GAE), and the learning curve
+    ``[(frames, episode return), ...]``."""
     torch.manual_seed(seed)
     probe = make_base_env(task, 1, seed, num_cues)
     obs_shape = probe.observation_spec["observation"].shape[1:]
@@ -251,7 +252,7 @@ def train(
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=config.entropy_coeff)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=config.lr)
     returns = EpisodeReturns(config.num_envs)
-    seen, update_s = 0, 0.0
+    seen, update_s, gae_s = 0, 0.0, 0.0
     start = time.perf_counter()
     for i, batch in enumerate(collector):  # batch: [num_envs, steps_per_batch]
         t0 = time.perf_counter()
@@ -260,6 +261,7 @@ def train(
         with without_next_state(loss_fn), set_recurrent_mode(True):
             with torch.no_grad():
                 advantage(batch)
+            gae_s += time.perf_counter() - t0
             for _ in range(config.epochs):
                 for rows in torch.randperm(config.num_envs).chunk(config.minibatches):
                     loss = loss_fn(batch[rows])  # whole rows: time stays intact
@@ -283,6 +285,7 @@ def train(
         frames_per_s=seen / elapsed,
         collect_s=elapsed - update_s,
         update_s=update_s,
+        gae_s=gae_s,
         episodes=len(returns.finished),
         final_return=returns.last_fraction(0.1),
         curve=returns.finished,

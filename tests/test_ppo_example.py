@@ -29,6 +29,7 @@ def test_memory_solves_cue_recall_and_mlp_cannot(cell, solved):
     else:  # a memoryless policy cannot beat guessing (0.5) by more than sampling noise
         assert result["greedy_return"] <= 0.62
     assert result["frames"] == 5120 and result["frames_per_s"] > 0  # 8 batches of 16 x 40
+    assert 0 < result["gae_s"] < result["update_s"] < result["frames"] / result["frames_per_s"]
 
 
 def test_popgym_task_trains_through_the_same_loop():
