@@ -8,7 +8,9 @@ Cells: TorchRL's ``GRUModule(128)`` and ``LSTMModule(128)``, recat cells ``Memor
 ``VARIANTS``): ``mamba2_nostart`` and ``mamba3_nostart`` (no start token), ``mamba2_lm`` (the
 Mamba-2 mixer's own language-model layout, ``d_state=128, head_dim=64, expand=2``: the cell's
 defaults before they were sized for RL) and ``mamba3_narrow`` (Mamba-3 in the Mamba-2 cell's
-layout at 128, 4 heads of 32 x 16 without expansion, against its default 16 heads of 16 x 16).
+layout at 128, 4 heads of 32 x 16 without expansion, against its default 16 heads of 16 x 16);
+``<rule>_compiled`` (the collector's step compiled) and ``<rule>_chunk64`` (the chunked scans
+in chunks of 64, the default before 32) measure speed options.
 
 Per task and cell it reports the final return (mean return of the last 10% of training
 episodes) of each seed, their mean with a 95% t-interval over seeds, the frames/s (median over
@@ -60,6 +62,10 @@ VARIANTS = {
     "mamba3_narrow": ("mamba3", dict(d_state=16, head_dim=32, expand=1)),
     **{
         f"{rule}_compiled": (rule, dict(compile_step=True))  # the collector's step compiled
+        for rule in ("mamba2", "mamba3", "gated_deltanet", "gated_deltanet2")
+    },
+    **{
+        f"{rule}_chunk64": (rule, dict(chunk_size=64))  # the scans' chunk before it was 32
         for rule in ("mamba2", "mamba3", "gated_deltanet", "gated_deltanet2")
     },
 }
