@@ -62,6 +62,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator, Mapping, Sequence
 
 import torch
@@ -187,6 +188,18 @@ class RecurrentModule(TensorDictModuleBase):
         """The tensordict keys of the recurrent state (optionally also their ``"next"`` twins)."""
         ks = list(self._state_specs)
         return ks + list(self._next_keys.values()) if include_next else ks
+
+    @property
+    def state_numel(self) -> int:
+        """Entries of the recurrent state per row: what a rollout stores at every step, twice
+        (root and ``("next", ...)``), and what TorchRL's GAE copies again (``docs/rl.md``).
+
+        Examples:
+            >>> from recat_rl.modules import make_memory_cell
+            >>> [make_memory_cell(r, 128).state_numel for r in ("mamba2", "mamba3", "gated_deltanet")]
+            [2529, 4737, 5249]
+        """
+        return sum(math.prod(shape) for shape, _ in self._state_specs.values())
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The primer that puts this module's zero state into an env's reset tensordicts."""
