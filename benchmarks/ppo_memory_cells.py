@@ -23,6 +23,7 @@ skips the runs already in it.
 
     python benchmarks/ppo_memory_cells.py                          # the committed result
     python benchmarks/ppo_memory_cells.py --tasks CountRecallEasy --cells gru,mamba2 --seeds 3
+    python benchmarks/ppo_memory_cells.py --values rollout   # GAE's values from the rollout
 """
 
 from __future__ import annotations
@@ -72,10 +73,10 @@ VARIANTS = {
 """Ablations: name -> (rule, the cell options that differ from the library's defaults)"""
 
 
-def run_one(task: str, cell: str, seed: int, frames: int) -> dict:
-    """One training run in a worker process (one thread)."""
+def run_one(task: str, cell: str, seed: int, frames: int, values: str = "gae") -> dict:
+    """One training run in a worker process (one thread); ``values``: ``PPOConfig.values``."""
     torch.set_num_threads(1)
-    config, kind = ppo.POPGYM, cell
+    config, kind = dataclasses.replace(ppo.POPGYM, values=values), cell
     if cell in VARIANTS:
         kind, options = VARIANTS[cell]
         config = dataclasses.replace(config, cell_options=options)
@@ -182,7 +183,7 @@ def payload(args, runs: list[dict], started: float, earlier_s: float) -> dict:
     return dict(
         command="python benchmarks/ppo_memory_cells.py " + " ".join(sys.argv[1:]),
         setting=dict(
-            dataclasses.asdict(ppo.POPGYM),
+            dataclasses.asdict(dataclasses.replace(ppo.POPGYM, values=args.values)),
             frames=args.frames,
             final_return="mean return of the last 10% of training episodes",
             returns="POPGym episode returns lie in [-1, 1]",
@@ -204,6 +205,12 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=150_000)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--name", default="ppo_memory_cells", help="results file stem")
+    p.add_argument(
+        "--values",
+        choices=["gae", "rollout"],
+        default="gae",
+        help="where GAE's values come from, for every cell alike (PPOConfig.values)",
+    )
     args = p.parse_args()
     if args.seeds < 3:
         p.error(f"--seeds: intervals and medians need at least 3 seeds, got {args.seeds}")
@@ -215,7 +222,8 @@ def main() -> None:
         import json
 
         old = json.loads(path.read_text())
-        if old.get("setting", {}).get("frames") == args.frames:
+        setting = old.get("setting", {})
+        if setting.get("frames") == args.frames and setting.get("values", "gae") == args.values:
             runs = [r for r in old["runs"] if r["task"] in args.tasks and r["cell"] in args.cells]
             for r in runs:
                 r["curve"] = binned_curve(r["curve"], args.frames)
@@ -231,7 +239,7 @@ def main() -> None:
     print(f"{len(done)} runs already in {path.name}, {len(todo)} to go", flush=True)
     started = time.perf_counter()
     with worker_pool(args.workers) as pool:
-        futures = {pool.submit(run_one, *job, args.frames): job for job in todo}
+        futures = {pool.submit(run_one, *job, args.frames, args.values): job for job in todo}
         for i, fut in enumerate(concurrent.futures.as_completed(futures), 1):
             r = fut.result()
             runs.append(r)

@@ -71,6 +71,12 @@ class PPOConfig:
     entropy_coeff: float = 0.01
     cell_options: dict = dataclasses.field(default_factory=dict)
     """options of a recat cell over its defaults (e.g. ``dict(d_state=64)``)"""
+    values: str = "gae"
+    """where GAE's values come from: ``"gae"``, TorchRL's GAE runs the critic in recurrent mode
+    over the batch (shifted: values of t and t+1 in one pass); ``"rollout"``, the collector's
+    policy writes each step's value and :func:`next_values_from_rollout` the next step's, so GAE
+    only runs its recursion. The same values up to rounding; ``"rollout"`` skips GAE's copies of
+    the stored state grids, which grow with the cell's state (``docs/rl.md``)."""
 
 
 POPGYM = PPOConfig(width=128, layout="default", steps_per_batch=128, lr=2e-3)
@@ -217,6 +223,30 @@ class EpisodeReturns:
         return sum(r for _, r in self.finished[-n:]) / n
 
 
+def next_values_from_rollout(batch, critic, value_key: str = "state_value") -> None:
+    """Set ``("next", value_key)`` of a collected ``[envs, time]`` batch from its own values.
+
+    Inside a row the value of ``s_{t+1}`` is the value the collector's policy wrote at ``t + 1``
+    (same parameters, same recurrent state). Where that step is not ``s_{t+1}`` -- the row's
+    last step, whose next observation starts the next batch, and a truncated step, whose next
+    observation is the final one of its episode -- the critic runs once, in sequential mode, on
+    those next observations and their stored ``("next", state)``. After a termination the next
+    value is never used (GAE multiplies it by ``1 - terminated``)."""
+    value = batch.get(value_key)
+    if value is None:
+        raise KeyError(f"{value_key!r}: missing; collect with a policy that writes the value")
+    following = torch.cat([value[:, 1:], value[:, -1:]], dim=1)  # the last step is set below
+    truncated = batch.get(("next", "truncated"), None)  # an env may only ever terminate
+    own = torch.zeros(value.shape[:2], dtype=torch.bool, device=value.device)
+    if truncated is not None:
+        own |= truncated.reshape(value.shape[:2])
+    own[:, -1] = True
+    ends = batch.get("next")[own]  # [M]: next observations, next states, is_init
+    with set_recurrent_mode(False), torch.no_grad():
+        following[own] = critic(ends).get(value_key)
+    batch.set(("next", value_key), following)
+
+
 def train(
     cell: str = "mamba2",
     frames: int = 60_000,
@@ -236,16 +266,21 @@ def train(
     num_actions = probe.action_spec.shape[-1]
     if not probe.is_closed:
         probe.close()
+    if config.values not in ("gae", "rollout"):
+        raise ValueError(f"values: expected 'gae' or 'rollout', got {config.values!r}")
     actor, critic, memory = build_agent(cell, obs_shape, num_actions, config)
     env = make_env(task, memory, config.num_envs, seed, num_cues)
+    rollout_values = config.values == "rollout"
+    # "rollout": the collector's policy also writes the value (the critic's head on the features)
+    policy = TensorDictSequential(actor, critic.module[-1]) if rollout_values else actor
     collector = Collector(
-        env, actor, frames_per_batch=config.num_envs * config.steps_per_batch, total_frames=frames
+        env, policy, frames_per_batch=config.num_envs * config.steps_per_batch, total_frames=frames
     )
     # shifted=True: values of t and t+1 in one recurrent pass over the root observations
     advantage = GAE(
         gamma=config.gamma,
         lmbda=config.lmbda,
-        value_network=critic,
+        value_network=None if rollout_values else critic,
         average_gae=True,
         shifted=True,
     )
@@ -260,6 +295,8 @@ def train(
         seen += batch.numel()
         with without_next_state(loss_fn), set_recurrent_mode(True):
             with torch.no_grad():
+                if rollout_values:
+                    next_values_from_rollout(batch, critic)
                 advantage(batch)
             gae_s += time.perf_counter() - t0
             for _ in range(config.epochs):
@@ -302,9 +339,13 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=60_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-cues", type=int, default=2)
+    p.add_argument(
+        "--values", choices=["gae", "rollout"], default="gae", help="see PPOConfig.values"
+    )
     args = p.parse_args()
     torch.set_num_threads(1)
     config = PPOConfig() if args.task == "cue_recall" else POPGYM
+    config = dataclasses.replace(config, values=args.values)
     r = train(args.cell, args.frames, args.seed, args.task, config, args.num_cues, log_every=10)
     print(
         f"{r['task']} {r['cell']}: {r['params']:,} memory params, return of the last 10% of "

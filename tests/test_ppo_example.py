@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from ppo_memory_cells import build_cell, train
@@ -21,9 +22,18 @@ def test_cells_are_built_at_matched_parameter_counts(width):
         assert abs(count_parameters(build_cell(kind, width)) / budget - 1) < 0.05, kind
 
 
-@pytest.mark.parametrize("cell,solved", [("mamba2", True), ("mlp", False)])
-def test_memory_solves_cue_recall_and_mlp_cannot(cell, solved):
-    result = train(cell, frames=4800, seed=0)
+@pytest.mark.parametrize(
+    "cell,solved,values",
+    [("mamba2", True, "gae"), ("mamba2", True, "rollout"), ("mlp", False, "gae")],
+)
+def test_memory_solves_cue_recall_and_mlp_cannot(cell, solved, values):
+    import dataclasses
+
+    from ppo_memory_cells import PPOConfig
+
+    result = train(
+        cell, frames=4800, seed=0, config=dataclasses.replace(PPOConfig(), values=values)
+    )
     if solved:
         assert result["greedy_return"] >= 0.9
     else:  # a memoryless policy cannot beat guessing (0.5) by more than sampling noise
@@ -42,6 +52,8 @@ def test_popgym_task_trains_through_the_same_loop():
 
     config = dataclasses.replace(POPGYM, steps_per_batch=64, epochs=1)
     r = train("mamba2", frames=2048, seed=0, task="CountRecallEasy", config=config)
+    with pytest.raises(ValueError, match="values: expected 'gae' or 'rollout'"):
+        train("mamba2", frames=2048, config=dataclasses.replace(config, values="critic"))
     assert r["frames"] == 2048 and r["episodes"] == 16 * (128 // 51)
     assert all(-1.0 - 1e-5 <= ret <= 1.0 + 1e-5 for _, ret in r["curve"])
     assert [at for at, _ in r["curve"]] == sorted(at for at, _ in r["curve"])
@@ -70,3 +82,42 @@ def test_unknown_popgym_task_names_the_known_ones():
 
     with pytest.raises(ValueError, match="CountRecallEasy"):
         make_base_env("CountRecalEasy", 2, 0)
+
+
+@pytest.mark.parametrize("cell", ["gru", "mamba2"])
+def test_rollout_values_give_torchrls_recurrent_gae(cell):
+    """``values="rollout"`` (the collector writes each step's value, the critic runs only on the
+    rows' last and truncated next observations) gives the advantages and targets of TorchRL's
+    GAE over the batch in recurrent mode, also across truncations (a 7-step limit) and
+    terminations (cue recall's 6-10-step episodes)."""
+    import dataclasses
+
+    from tensordict.nn import TensorDictSequential
+    from torchrl.collectors import Collector
+    from torchrl.modules import set_recurrent_mode
+    from torchrl.objectives.value import GAE
+
+    from ppo_memory_cells import PPOConfig, build_agent, make_env, next_values_from_rollout
+    from recat_rl.modules.recurrent import without_next_state
+
+    torch.manual_seed(0)
+    config = dataclasses.replace(PPOConfig(), num_envs=4)
+    actor, critic, cell_ = build_agent(cell, torch.Size([3]), 2, config)  # cue recall: 3 -> 2
+    env = make_env("cue_recall", cell_, 4, seed=0)
+    policy = TensorDictSequential(actor, critic.module[-1])
+    collector = Collector(env, policy, frames_per_batch=4 * 30, total_frames=4 * 30,
+                          max_frames_per_traj=7)  # fmt: skip
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["next", "truncated"].any() and batch["next", "terminated"].any()
+    reference = batch.exclude("state_value")
+    kw = dict(gamma=0.9, lmbda=0.95, average_gae=False, shifted=True)
+    with without_next_state(critic), set_recurrent_mode(True), torch.no_grad():
+        # room for every truncation's inserted next observation: the default budget of 1
+        # marks the steps it displaces invalid
+        GAE(value_network=critic, shifted_budget=30, **kw)(reference)
+        next_values_from_rollout(batch, critic)
+        GAE(value_network=None, **kw)(batch)
+    assert reference["shifted_valid"].all()
+    for key in ("advantage", "value_target"):
+        torch.testing.assert_close(batch[key], reference[key], atol=1e-5, rtol=1e-4)
