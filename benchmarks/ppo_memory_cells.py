@@ -15,8 +15,8 @@ in chunks of 64, the default before 32) measure speed options.
 Per task and cell it reports the final return (mean return of the last 10% of training
 episodes) of each seed, their mean with a 95% t-interval over seeds, the frames/s (median over
 seeds) and its ratio to GRUModule's in the same run, the collection and update seconds (and
-the update's seconds in GAE, ``gae_s``, for runs that recorded it); the learning curves go to ``ppo_memory_cells.png`` (mean over seeds of the episode return against
-frames, binned). Runs go round-robin over seeds (seed 0 of every cell, then seed 1 ...), two
+the update's seconds in GAE, ``gae_s``, for runs that recorded it); the learning curves go to
+``ppo_memory_cells.png`` (mean over seeds of the episode return against frames, binned). Runs go round-robin over seeds (seed 0 of every cell, then seed 1 ...), two
 processes at a time by default (``--workers``), one thread each, so that load hits every cell
 alike. The JSON is rewritten after every run; a killed benchmark rerun with the same arguments
 skips the runs already in it.
