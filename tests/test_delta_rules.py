@@ -343,3 +343,27 @@ def test_chunk_size_none_is_the_torch_kernels_default(rule):
             build_mixer(rule, 32, **opts, chunk_size=bad)
         with pytest.raises(ValueError, match="^chunk_size: expected a positive int or None"):
             mixer_class(rule)(32, **opts, chunk_size=bad)
+
+
+@pytest.mark.parametrize("kernel", ["ssd", "mamba3"])
+def test_a_bad_chunk_size_fails_before_a_fast_kernel_is_called(kernel, monkeypatch):
+    """A fast backend (a GPU kernel, absent here) would read ``chunk_size=0`` as "its default":
+    the size is refused before dispatch. The backend is a recording stand-in."""
+    import recat_rl.ops.mamba3 as m3
+    import recat_rl.ops.ssd as ssd
+    from recat_rl.ops.mamba3 import mamba3_chunked
+    from recat_rl.ops.ssd import ssd_chunked
+
+    called = []
+    module = ssd if kernel == "ssd" else m3
+    monkeypatch.setattr(module, "fast_kernel", lambda *a: lambda *x, **k: called.append(k))
+    B, T, H, P, N = 1, 5, 2, 3, 4
+    x, dt = torch.randn(B, T, H, P), torch.rand(B, T, H)
+    Bm, C = torch.randn(B, T, H, N), torch.randn(B, T, H, N)
+    with pytest.raises(ValueError, match="^chunk_size: expected a positive int or None, got 0"):
+        if kernel == "ssd":
+            ssd_chunked(x, dt, -torch.rand(H), Bm, C, chunk_size=0)
+        else:
+            mamba3_chunked(x, dt, -torch.rand(B, T, H), Bm, C, torch.randn(B, T, H),
+                           torch.randn(B, T, H, 1), chunk_size=0)  # fmt: skip
+    assert not called

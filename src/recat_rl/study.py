@@ -482,7 +482,10 @@ def _results_name(argv: list[str], default: str) -> tuple[str, list[str]]:
         if a == "--name" or a.startswith("--name="):
             value = a.partition("=")[2] if "=" in a else (argv[i + 1] if i + 1 < len(argv) else "")
             if not value or value.startswith("-") or "/" in value:
-                raise SystemExit(f"--name: expected a results file stem like {default}_seed1")
+                raise SystemExit(
+                    f"--name: expected a results file stem like {default}_seed1 (no '/', not "
+                    f"an option), got {value!r}"
+                )
             name, i = value, i + (1 if "=" in a else 2)
             continue
         rest.append(a)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import torch
 
-from recat_rl.ops._checks import check_shape
+from recat_rl.ops._checks import check_chunk_size, check_shape
 from recat_rl.ops.backends import fast_kernel
 from recat_rl.ops.decay_scan import decay_scan_chunked, decay_scan_step
 
@@ -64,6 +64,7 @@ def ssd_chunked(
     ``chunk_size=None``: the kernel's own (the torch kernel's
     :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE`, the fast backend's default)."""
     _check_ssd(x, dt, A, D, time_axis=True)
+    check_chunk_size(chunk_size)  # before any kernel: a fast one would read 0 as its default
     fast = fast_kernel("mamba2", "chunked", backend, x)
     if fast is not None:
         return fast(x, dt, A, B, C, D=D, state=state, reset=reset, chunk_size=chunk_size)
