@@ -30,7 +30,7 @@ from pathlib import Path
 from _common import write_results
 from recat_rl.demo import DEMO
 from recat_rl.evaluation.metrics import wilson_interval
-from recat_rl.study import collect_demos, evaluate_checkpoint, study_seeds, train_methods
+from recat_rl.study import collect_demos, evaluate_checkpoint, study_seeds, train_runs
 from recat_rl.training.checkpoint import list_checkpoints, step_of
 from recat_rl.workers import worker_pool
 
@@ -78,12 +78,12 @@ def main() -> None:
             f"log interval {log_every} (e.g. 4, 5, 10), got {args.checkpoints}"
         )
     tic = time.perf_counter()
-    data = collect_demos(cfg, TASK)
+    collect_demos(cfg, TASK)
     seeds = study_seeds(cfg, TASK)
     if set(seeds["demonstration"]) & set(seeds["evaluation"]):
         raise SystemExit("the demonstration and evaluation seeds overlap")
     task_dir = Path(cfg.out) / TASK
-    train_s = train_methods(cfg, data, task_dir)
+    train_s = {m: s for (_, m), s in train_runs(cfg, [(TASK, m) for m in cfg.methods]).items()}
     jobs = [
         (method, checkpoint)
         for method in cfg.methods

@@ -5,14 +5,24 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from recat_rl.cli import main
 from recat_rl.demo import DEMO
 from recat_rl.envs.count import SHORT_INSTRUCTION
-from recat_rl.study import ABLATION_PROFILES, EVAL_SEED, PROFILES, StudyConfig, run_study
+from recat_rl.study import (
+    ABLATION_PROFILES,
+    EVAL_SEED,
+    PROFILES,
+    StudyConfig,
+    run_study,
+    train_runs,
+)
+from recat_rl.training.checkpoint import load_checkpoint
 
 
 def read_json(path):
@@ -46,6 +56,21 @@ def test_every_task_and_method_is_trained_evaluated_and_tabled(study):
     memory = saved["aggregated"]["recat"]["parameters"]["total"]
     assert memory > saved["aggregated"]["no_memory"]["parameters"]["total"]
     assert saved["wall_time"]["total_s"] > 0
+
+
+def test_one_queue_of_workers_over_all_tasks_trains_what_one_process_trains(study, tmp_path):
+    cfg, _ = study
+    pooled = dataclasses.replace(cfg, out=str(tmp_path), train_workers=2, threads=1)  # as here
+    for task in cfg.tasks:
+        shutil.copytree(f"{cfg.out}/{task}/demos", tmp_path / task / "demos")
+    seconds = train_runs(pooled, cfg.runs())
+    assert list(seconds) == cfg.runs()  # in the caller's order, whatever order they ran in
+    for task, method in cfg.runs():
+        alone = load_checkpoint(f"{cfg.out}/{task}/{method}").state_dict
+        side_by_side = load_checkpoint(tmp_path / task / method).state_dict
+        assert alone.keys() == side_by_side.keys()
+        for name, value in alone.items():
+            torch.testing.assert_close(side_by_side[name], value, rtol=0, atol=0)
 
 
 def test_the_demos_jitter_one_nominal_scene_and_the_seeds_are_recorded(study):

@@ -6,7 +6,8 @@
 2. for every method (a name of :data:`recat_rl.training.methods.METHODS`: ReCAT, its
    baselines and ablations as :class:`~recat_rl.modules.configuration.PolicyConfig` overrides),
    train one policy per task with the same recipe and seed (``<out>/<task>/<method>``; the
-   paper trains one policy per task and configuration);
+   paper trains one policy per task and configuration), ``train_workers`` trainings at once
+   from one queue over every task (:func:`train_runs`);
 3. evaluate it on ``episodes`` held-out starts (reset seeds ``EVAL_SEED + i``, see
    :data:`EVAL_SEED`; the demonstrations use seeds from ``seed`` on, far below) in the same
    scene distribution as the demos; :func:`study_seeds` lists both. A task given several
@@ -236,17 +237,30 @@ def _timed_train(cfg: StudyConfig, data: Path, run: Path, method: str) -> float:
     return time.perf_counter() - t0
 
 
-def train_methods(cfg: StudyConfig, data: Path, task_dir: Path) -> dict[str, float]:
-    """Train every method on ``data`` (``train_workers`` at once, each in a spawned process);
-    returns each training's wall time. Each run is seeded on its own, so where it ran does not
-    change its result."""
+def train_runs(cfg: StudyConfig, runs: list[tuple[str, str]]) -> dict[tuple[str, str], float]:
+    """Train every ``(task, method)`` of ``runs`` on its task's demonstrations (collected
+    before), ``train_workers`` at once, each in a spawned process, from one queue over all
+    tasks: the longest tasks' runs (by their demonstrations' steps) go first, so that no core
+    idles while one task's last training finishes. Returns each training's wall time. Each run
+    is seeded on its own, so where and when it ran does not change its result."""
     if cfg.train_workers < 1:
         raise ValueError(f"train_workers: expected a positive int, got {cfg.train_workers}")
-    if cfg.train_workers == 1 or len(cfg.methods) == 1:
-        return {m: _timed_train(cfg, data, task_dir / m, m) for m in cfg.methods}
+    out = Path(cfg.out)
+    order = sorted(runs, key=lambda run: -_demo_steps(out / run[0] / "demos"))  # stable
+    if cfg.train_workers == 1 or len(order) == 1:
+        return {(t, m): _timed_train(cfg, out / t / "demos", out / t / m, m) for t, m in order}
     with worker_pool(cfg.train_workers) as pool:
-        futures = {m: pool.submit(_timed_train, cfg, data, task_dir / m, m) for m in cfg.methods}
-        return {m: f.result() for m, f in futures.items()}
+        futures = {
+            (t, m): pool.submit(_timed_train, cfg, out / t / "demos", out / t / m, m)
+            for t, m in order
+        }
+        return {run: futures[run].result() for run in runs}
+
+
+def _demo_steps(data: Path) -> int:
+    """The control steps of the demonstrations in ``data`` (its manifest; 0 without one)."""
+    manifest = read_manifest(data)
+    return 0 if manifest is None else sum(e["steps"] for e in manifest["episodes"])
 
 
 def evaluate_checkpoint(
@@ -306,10 +320,9 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     clock = _StudyClock(out)
     start = time.perf_counter()
     times: dict[str, float] = {}
-    per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.methods}
     for task in cfg.tasks:
         t0 = time.perf_counter()
-        data = collect_demos(cfg, task)
+        collect_demos(cfg, task)
         times[f"{task}/collect_s"] = time.perf_counter() - t0
         clock.save()
         seeds = study_seeds(cfg, task)
@@ -319,17 +332,18 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
                 f"overlap the evaluation seeds {EVAL_SEED} .. {EVAL_SEED + cfg.episodes - 1}; "
                 "use a seed that keeps them apart"
             )
+    t0 = time.perf_counter()
+    for (task, method), seconds in train_runs(cfg, cfg.runs()).items():
+        times[f"{task}/{method}/train_s"] = seconds
+    times["train_wall_s"] = time.perf_counter() - t0
+    clock.save()
+    per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.methods}
+    for task, method in cfg.runs():
+        run = out / task / method
         t0 = time.perf_counter()
-        for method, seconds in train_methods(cfg, data, out / task).items():
-            times[f"{task}/{method}/train_s"] = seconds
-        times[f"{task}/train_wall_s"] = time.perf_counter() - t0
+        per_method[method].append(evaluate_checkpoint(cfg, task, run, run / "eval", method))
+        times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
         clock.save()
-        for method in cfg.methods:
-            run = out / task / method
-            t0 = time.perf_counter()
-            per_method[method].append(evaluate_checkpoint(cfg, task, run, run / "eval", method))
-            times[f"{task}/{method}/eval_s"] = time.perf_counter() - t0
-            clock.save()
     aggregated = {m: combine_tasks(blocks) for m, blocks in per_method.items()}
     per_instruction = instruction_table(aggregated)
     table = markdown_table(aggregated) + "\n\n" + summary_table(aggregated) + "\n"
