@@ -29,15 +29,16 @@ re-run study is the whole study's, and ``this_invocation_s`` the last call's.
 
 ``layout_seed`` (default 0) gives each task a nominal scene and ``layout_jitter`` (default
 3 cm) a narrow distribution around it (see :class:`~recat_rl.envs.base.PandaTaskEnv`): every
-reset seed moves each object and the arm's start by up to 3 cm, and the memory cue stays fully
-random, so that every evaluation rollout starts from a state no demonstration started from and
+reset seed moves each object and the arm's start by up to 3 cm, and the memory cue (recall's
+start) takes one of ``cue_slots`` (default 3) places, so that every evaluation rollout starts from a state no demonstration started from and
 a small CPU budget is still spent on what the comparison is about (what the policy must
 remember, not visual generalisation over whole tables). ``layout_seed=None`` randomises the
 whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
 15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
-the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`) are the CPU demo's shorter
-episodes; ``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its
-window keeps its length in seconds.
+the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` waiting 8 s and
+taking the pot off, :data:`TIMER_INSTRUCTION`) are the CPU demo's shorter episodes;
+``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its window keeps
+its length in seconds.
 
 Examples:
     >>> cfg = StudyConfig(tasks=("count",), methods=("recat", "no_memory"))
@@ -87,6 +88,10 @@ EVAL_SEED = 10_000
 """reset seed of evaluation rollout 0 (rollout i uses ``EVAL_SEED + i``)"""
 REFERENCE_HZ = 15.0
 """the control rate at which the methods' step counts (``history_stride``) are given"""
+TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True)
+"""the CPU studies' timer: a wait of 8 s, longer than the short-history baseline's window (8
+frames 1/3 s apart at 5 Hz, 4.2 s), as the paper's 30 s wait is longer than its; then the pot
+taken off the stove where it stands, not a second pick-and-place of a small object"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,10 +110,12 @@ class StudyConfig:
     """nominal scene (None: fully random scenes, the paper's protocol)"""
     layout_jitter: float = 0.03
     """with layout_seed: per-seed jitter (m) of every object but the memory cue and of the arm start"""
+    cue_slots: int | None = 3
+    """with layout_seed: the memory cue (recall's start) at one of this many places (None: anywhere)"""
     control_hz: float = 5.0
     """control rate of collection and evaluation (Hz, a divisor of 240)"""
     instructions: dict[str, tuple[str, ...]] = dataclasses.field(
-        default_factory=lambda: {"count": (SHORT_INSTRUCTION,)}
+        default_factory=lambda: {"count": (SHORT_INSTRUCTION,), "timer": (TIMER_INSTRUCTION,)}
     )
     """instructions per task (a task not named gets its default; several: demonstration and
     evaluation rollout i get instructions[i % n], one policy learns them all)"""
@@ -162,6 +169,8 @@ class StudyConfig:
         if self.layout_seed is not None:
             options["layout_seed"] = self.layout_seed
             options["layout_jitter"] = self.layout_jitter
+            if self.cue_slots is not None:
+                options["cue_slots"] = self.cue_slots
         if len(self.instructions.get(task, ())) == 1:
             options["instruction"] = self.instructions[task][0]
         return options
@@ -198,6 +207,7 @@ def collect_demos(cfg: StudyConfig, task: str) -> Path:
             instructions=cfg.episode_instructions(task),
             layout_seed=cfg.layout_seed,
             layout_jitter=options.get("layout_jitter", 0.0),
+            cue_slots=options.get("cue_slots"),
             control_hz=cfg.control_hz,
         )
     )
@@ -393,7 +403,7 @@ PROFILES: dict[str, StudyConfig] = {
         out="runs/table_quick",
         methods=("recat", "no_memory", "short_history"),
         demos=40,
-        steps=1000,
+        steps=3000,
         decoder_steps=32,
         episodes=20,
         videos=0,

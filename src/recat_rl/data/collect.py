@@ -98,6 +98,8 @@ class CollectConfig:
     """fix the scene (the same object positions in every episode, the task's cue aside)"""
     layout_jitter: float = 0.0
     """with layout_seed: move objects and the arm's start by up to this many metres (per seed)"""
+    cue_slots: int | None = None
+    """with layout_seed: the memory cue (recall's start) at one of this many places (None: anywhere)"""
     control_hz: float = 15.0
     """control rate (Hz; a divisor of 240)"""
     keep_failures: bool = False
@@ -128,6 +130,8 @@ def _env_options(config: CollectConfig) -> dict:
         options["instruction"] = config.instruction
     if config.layout_seed is not None:
         options["layout_seed"] = config.layout_seed
+    if config.cue_slots is not None:
+        options["cue_slots"] = config.cue_slots
     return options
 
 

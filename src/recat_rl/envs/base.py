@@ -29,6 +29,12 @@ random. ``layout_jitter`` (m, default 0) makes it a narrow distribution drawn fr
 seed: every non-cue object of the nominal scene moves by up to ``layout_jitter`` along x and y,
 and the arm starts with its grasp point moved by up to ``layout_jitter`` along x, y and z from
 home (:meth:`PandaTaskEnv.start_posture`); so every reset seed gives its own start state.
+``cue_slots`` (with ``layout_seed``; default None) narrows the cue too: the nominal scene gets
+that many cue positions, and each reset seed puts the cue at one of them, chosen uniformly (not
+jittered: which slot is what the policy must remember). A small CPU budget then learns to reach
+a few places instead of the whole table, and a policy without memory still has to guess among
+``cue_slots`` places (success about ``1 / cue_slots``); tasks without a positional cue (count,
+timer) are unaffected.
 Tasks give their durations in seconds and convert them with :meth:`PandaTaskEnv.steps`, so that
 ``control_hz`` changes how many (and how long) actions an episode has, not its duration.
 
@@ -86,6 +92,7 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
         render_mode: str | None = None,
         layout_seed: int | None = None,
         layout_jitter: float = 0.0,
+        cue_slots: int | None = None,
     ) -> None:
         if not isinstance(image_size, int) or not 16 <= image_size <= 512:
             raise ValueError(f"image_size: expected an int in [16, 512], got {image_size!r}")
@@ -106,6 +113,16 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
         if not isinstance(layout_jitter, float | int) or not 0.0 <= layout_jitter <= 0.1:
             raise ValueError(f"layout_jitter: expected metres in [0, 0.1], got {layout_jitter!r}")
         self.layout_jitter = float(layout_jitter)
+        if cue_slots is not None and (
+            isinstance(cue_slots, bool) or not isinstance(cue_slots, int) or not 2 <= cue_slots <= 6
+        ):
+            raise ValueError(f"cue_slots: expected an int in [2, 6] or None, got {cue_slots!r}")
+        if cue_slots is not None and layout_seed is None:
+            raise ValueError(
+                "cue_slots: the cue's slots belong to a nominal scene; give a layout_seed too "
+                "(or leave cue_slots at None for a fully random scene)"
+            )
+        self.cue_slots = cue_slots
         self.home = HOME
         self.render_mode = render_mode
         self.default_instruction = instruction or self.make_instruction()
@@ -201,7 +218,9 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
         ``layout_jitter`` (:func:`~recat_rl.envs._layout.jitter_layout`, from the reset seed;
         ``given`` positions stay), except the task's :attr:`cue_positions` (what the policy must
         remember, e.g. the sponge's start), which stay random, drawn last and kept at the
-        largest spacing from the fixed ones.
+        largest spacing from the fixed ones; with ``cue_slots`` each cue takes one of that many
+        positions drawn with the nominal scene (at that spacing from it and from each other),
+        chosen per reset seed.
         """
         if self.layout_seed is None:
             return sample_layout(self.np_random, spacing, given, low, high)
@@ -211,7 +230,12 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
             scene = jitter_layout(self.np_random, scene, fixed, self.layout_jitter, tuple(given))
         widest = max(spacing.values())
         cues = {k: widest for k in spacing if k in self.cue_positions}
-        return sample_layout(self.np_random, {**fixed, **cues}, {**scene, **given}, low, high)
+        if self.cue_slots is None:
+            return sample_layout(self.np_random, {**fixed, **cues}, {**scene, **given}, low, high)
+        nominal = {**fixed, **{f"{k}/{i}": widest for k in cues for i in range(self.cue_slots)}}
+        slots = sample_layout(np.random.default_rng(self.layout_seed), nominal, given, low, high)
+        chosen = {k: slots[f"{k}/{self.np_random.integers(self.cue_slots)}"] for k in cues}
+        return {**scene, **chosen, **given}
 
     def start_posture(self) -> np.ndarray:
         """The arm's joints at reset: :data:`~recat_rl.envs.robot.HOME`, or with

@@ -88,10 +88,12 @@ class Planner:
             return
         self.points.append(point)
 
-    def hold(self, steps: int, label: str = "") -> None:
-        """Stay exactly at the last waypoint for ``steps`` steps (no randomization)."""
+    def hold(self, steps: int, label: str = "", width: float | None = None) -> None:
+        """Stay exactly at the last waypoint's position for ``steps`` steps (no randomization),
+        with its gripper width or, given ``width``, moving the fingers to it."""
         last = self.points[-1]
-        self.points.append(Waypoint(last.xyz, last.width, int(steps), label))
+        width = last.width if width is None else float(width)
+        self.points.append(Waypoint(last.xyz, width, int(steps), label))
 
     def pick(self, xy, z: float, lift_label: str = "", lift: float = HOVER) -> None:
         """Hover over ``xy``, descend to ``z``, close, lift to ``lift`` (labelled ``lift_label``)."""

@@ -9,12 +9,19 @@ Success: pot on the stove, a wait within ``T +/- tolerance * T`` (default tolera
 3 s +/- 0.3 s; the paper's real task is 30 s +/- 1 s), and the pepper in the pot.
 
 Instruction: ``"put the pot on the stove, wait three seconds, then put the pepper in the pot"``;
-durations of 2, 3 or 4 whole seconds are supported. Default episode limit:
-``260 / 15 + 2 * T`` s, i.e. ``260 + 15 * T * 2`` steps at 15 Hz.
+durations of 2 to 10 whole seconds are supported. Default episode limit:
+``260 / 15 + 2 * T`` s, i.e. ``260 + 15 * T * 2`` steps at 15 Hz. The instruction may end with
+``"then take the pot off the stove"`` instead (:meth:`TimerEnv.make_instruction` with
+``take_off=True``): after the wait the gripper closes on the pot where it let it go and lifts it
+by :data:`TAKE_OFF_HEIGHT`, which ends the episode. The timing is the same; what follows it is a
+grasp where the hand already is instead of a second pick-and-place of a small object, which is
+the CPU studies' variant: it leaves the wait, not the pepper, as what a small policy has to
+learn.
 
 Stage fields (``info``): ``pot_on_stove``, ``wait_s`` (seconds waited so far, final once the
 wait ended), ``left_wait``, ``wait_early`` / ``wait_late`` (left before / after the window),
-``wait_ok``, ``pepper_in_pot``, ``wait_target`` (T), and ``success``. Stage-table columns:
+``wait_ok``, ``pepper_in_pot``, ``pot_taken_off``, ``take_off`` (the instruction's last step is
+taking the pot off), ``wait_target`` (T), and ``success``. Stage-table columns:
 :meth:`TimerEnv.stage_columns`; the expert: :meth:`TimerEnv.expert_plan`.
 
 Layout options for ``reset(options=...)``: ``stove_xy``, ``pot_xy``, ``pepper_xy``.
@@ -40,12 +47,16 @@ from recat_rl.envs.experts import CLOSED, HOVER, OPEN, Planner
 from recat_rl.envs.instructions import number_word, parse_number
 from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column, uniform
 
-SUPPORTED_SECONDS = range(2, 5)
+SUPPORTED_SECONDS = range(2, 11)
 STOVE_HALF = 0.06
 STOVE_TOP = 0.01
 POT_RADIUS, POT_HEIGHT = 0.03, 0.05
 PEPPER_HALF = (0.015, 0.015, 0.02)
 LEAVE_RADIUS = 0.03
+TAKE_OFF_HEIGHT = 0.05
+"""how far (m) above its resting height the held pot must be to count as taken off the stove"""
+TAKE_OFF = "then take the pot off the stove"
+PEPPER = "then put the pepper in the pot"
 
 
 class TimerEnv(PandaTaskEnv):
@@ -60,6 +71,8 @@ class TimerEnv(PandaTaskEnv):
         "wait_late": bool,
         "wait_ok": bool,
         "pepper_in_pot": bool,
+        "pot_taken_off": bool,
+        "take_off": bool,
         "wait_target": float,
     }
 
@@ -70,14 +83,25 @@ class TimerEnv(PandaTaskEnv):
         super().__init__(*args, **kwargs)
 
     @classmethod
-    def make_instruction(cls, seconds: int = 3) -> str:
-        return (
-            f"put the pot on the stove, wait {number_word(seconds)} seconds, "
-            "then put the pepper in the pot"
-        )
+    def make_instruction(cls, seconds: int = 3, take_off: bool = False) -> str:
+        """The instruction to wait ``seconds``, then add the pepper (or take the pot off).
+
+        Examples:
+            >>> TimerEnv.make_instruction(8, take_off=True)
+            'put the pot on the stove, wait eight seconds, then take the pot off the stove'
+        """
+        last = TAKE_OFF if take_off else PEPPER
+        return f"put the pot on the stove, wait {number_word(seconds)} seconds, {last}"
 
     def parse_instruction(self, instruction: str) -> None:
         self.wait_target = float(parse_number(instruction, "second", SUPPORTED_SECONDS))
+        text = instruction.lower()
+        if ("pepper" in text) == ("off the stove" in text):
+            raise ValueError(
+                f"instruction {instruction!r}: expected it to end with {PEPPER!r} or "
+                f"{TAKE_OFF!r} (exactly one of them)"
+            )
+        self.take_off = "off the stove" in text
 
     def step_limit(self) -> int:
         return self.steps(260 / 15 + 2 * self.wait_target)
@@ -110,6 +134,7 @@ class TimerEnv(PandaTaskEnv):
         self.wait_anchor: np.ndarray | None = None
         self.wait_end: int | None = None
         self.pepper_in_pot = False
+        self.pot_taken_off = False
 
     @property
     def wait_s(self) -> float:
@@ -143,7 +168,12 @@ class TimerEnv(PandaTaskEnv):
             and np.linalg.norm(pepper[:2] - pot[:2]) < POT_RADIUS
             and pot_top < pepper[2] < pot_top + PEPPER_HALF[2] + 0.02
         )
-        return self.pepper_in_pot
+        self.pot_taken_off = bool(
+            self.pot_on_stove
+            and held == self.pot
+            and pot[2] > STOVE_TOP + POT_HEIGHT / 2 + TAKE_OFF_HEIGHT
+        )
+        return self.pot_taken_off if self.take_off else self.pepper_in_pot
 
     def stage(self) -> dict[str, Any]:
         left = self.wait_end is not None
@@ -158,23 +188,34 @@ class TimerEnv(PandaTaskEnv):
             or (not left and wait > self.wait_target + window),
             "wait_ok": left and abs(wait - self.wait_target) <= window,
             "pepper_in_pot": self.pepper_in_pot,
+            "pot_taken_off": self.pot_taken_off,
+            "take_off": self.take_off,
             "wait_target": self.wait_target,
         }
 
     @property
     def success(self) -> bool:
         stage = self.stage()
-        return bool(stage["pot_on_stove"] and stage["wait_ok"] and self.pepper_in_pot)
+        finished = self.pot_taken_off if self.take_off else self.pepper_in_pot
+        return bool(stage["pot_on_stove"] and stage["wait_ok"] and finished)
 
     def expert_plan(self, plan: Planner) -> None:
-        """Pot to the stove, keep still for T (label ``"wait"``), pepper into the pot."""
+        """Pot to the stove, keep still for T (label ``"wait"``), pepper into the pot (or the pot
+        gripped again and lifted off the stove)."""
         plan.pick(self.pot_xy, POT_HEIGHT / 2)
         stove_z = STOVE_TOP + POT_HEIGHT / 2 + 0.004
         plan.go(*self.stove_xy, HOVER, CLOSED, 18)
         plan.go(*self.stove_xy, stove_z, CLOSED, 10)
         plan.go(*self.stove_xy, stove_z, OPEN, 3)
         # the wait starts at the release (end of opening) and ends ~3 steps into the next move
-        plan.hold(self.steps(self.wait_target) - round(4 * plan.rate), label="wait")
+        wait = self.steps(self.wait_target) - round(4 * plan.rate)
+        if self.take_off:  # closing the hand keeps it still: part of the wait
+            close = max(1, round(3 * plan.rate))
+            plan.hold(wait - close, label="wait")
+            plan.hold(close, width=CLOSED)
+            plan.go(*self.stove_xy, HOVER, CLOSED, 10)
+            return
+        plan.hold(wait, label="wait")
         plan.pick(self.pepper_xy, PEPPER_HALF[2])
         pot_top = STOVE_TOP + POT_HEIGHT
         plan.place(self.stove_xy, pot_top + PEPPER_HALF[2] + 0.01)
@@ -190,19 +231,28 @@ class TimerEnv(PandaTaskEnv):
         """The paper's *Pot timer* columns (its names in brackets): ``pot_on_stove``,
         ``wait_early`` ["No wait": left the wait before the window], ``wait_late`` ["Wrong
         wait": left after the window, or still waiting past it], ``wait_ok`` ["~30 s wait",
-        labelled with T when every episode has the same one], ``pepper_in_pot``, ``success``.
+        labelled with T when every episode has the same one], ``pepper_in_pot`` (or
+        ``pot_taken_off`` when no episode's instruction asks for the pepper; both when some do),
+        ``success``.
 
         Examples:
-            >>> [c.label for c in TimerEnv.stage_columns([{"wait_target": 3.0}])][3]
-            '≈3 s wait'
+            >>> [c.label for c in TimerEnv.stage_columns([{"wait_target": 3.0}])][3:5]
+            ['≈3 s wait', 'pepper in the pot']
+            >>> [c.label for c in TimerEnv.stage_columns([{"take_off": True}])][4]
+            'pot taken off'
         """
         t = uniform(episodes, "wait_target")
         wait = "correct wait" if t is None else f"≈{float(t):g} s wait"
+        finish = []
+        if any(not e.get("take_off", False) for e in episodes):
+            finish.append(field_column("pepper_in_pot", "pepper in the pot"))
+        if any(e.get("take_off", False) for e in episodes):
+            finish.append(field_column("pot_taken_off", "pot taken off"))
         return [
             field_column("pot_on_stove", "pot on stove"),
             field_column("wait_early", "no wait (left early)"),
             field_column("wait_late", "wrong wait (late)"),
             field_column("wait_ok", wait),
-            field_column("pepper_in_pot", "pepper in the pot"),
+            *finish,
             success_column(),
         ]

@@ -96,7 +96,7 @@ def _waiting(s: Stages) -> bool:
 
 
 def _timer_stage(s: Stages, cue) -> int:
-    if s["pepper_in_pot"]:
+    if s["pepper_in_pot"] or s.get("pot_taken_off", False):
         return 3
     if s["left_wait"]:
         return 2
