@@ -68,3 +68,39 @@ def test_expert_returns_the_sponge_at_5_hz_in_jittered_scenes():
     env.close()
     assert 0 < np.ptp(plates, axis=0).max() <= 0.06  # jittered around one nominal plate
     assert np.ptp(starts, axis=0).max() > 0.06  # the memory cue is not confined to the jitter
+
+
+def test_with_cue_slots_the_start_is_one_of_a_few_places_and_memory_still_decides():
+    """The CPU studies' recall: the sponge starts at one of three places of the nominal scene
+    (chosen by the reset seed, not jittered), at the plate's spacing from it and each other."""
+    env = RecallEnv(
+        render_images=False, control_hz=5, layout_seed=0, layout_jitter=0.03, cue_slots=3
+    )
+    starts, plates = [], []
+    for seed in range(12):
+        env.reset(seed=seed)
+        starts.append(tuple(env.start_xy))
+        plates.append(env.plate_xy)
+    places = sorted(set(starts))
+    assert len(places) == 3  # every place is used, no other
+    assert min(np.linalg.norm(np.subtract(a, b)) for a in places for b in places if a != b) >= 0.2
+    assert (
+        min(np.linalg.norm(np.subtract(s, p)) for s, p in zip(starts, plates, strict=True)) >= 0.17
+    )
+    env.reset(seed=5)
+    again = tuple(env.start_xy)
+    assert again == starts[5]  # the reset seed decides
+    for seed in (starts.index(place) for place in places):
+        assert expert_trajectory(env, seed).infos[-1]["success"]
+    env.close()
+
+
+@pytest.mark.parametrize("bad", [1, 7, 2.5, True])
+def test_cue_slots_must_be_a_small_count(bad):
+    with pytest.raises(ValueError, match="cue_slots: expected an int in"):
+        RecallEnv(render_images=False, layout_seed=0, cue_slots=bad)
+
+
+def test_cue_slots_need_a_nominal_scene():
+    with pytest.raises(ValueError, match="give a layout_seed"):
+        RecallEnv(render_images=False, cue_slots=3)

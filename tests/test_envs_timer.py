@@ -26,7 +26,8 @@ def seen():
 
 
 @pytest.mark.parametrize(
-    ("seed", "seconds", "target"), [(0, "three", 3), (1, "2", 2), (2, "four", 4)]
+    ("seed", "seconds", "target"),
+    [(0, "three", 3), (1, "2", 2), (2, "four", 4), (3, "eight", 8), (4, "10", 10)],
 )
 def test_expert_waits_the_instructed_time(env, seed, seconds, target):
     traj = expert_trajectory(env, seed, options={"instruction": instruction(seconds)})
@@ -90,3 +91,45 @@ def test_expert_waits_within_the_window_at_5_hz_in_jittered_scenes(seconds):
         assert abs(last["wait_s"] - seconds) <= 0.1 * seconds + 1e-9
         assert len(traj.actions) <= env.max_steps / 1.5
     env.close()
+
+
+@pytest.mark.parametrize(("hz", "seconds"), [(5, 8), (5, 3), (15, 3)])
+def test_expert_takes_the_pot_off_after_the_instructed_wait(hz, seconds):
+    """The CPU studies' variant: the wait, then the pot gripped where it stands and lifted."""
+    env = TimerEnv(render_images=False, control_hz=hz, layout_seed=0, layout_jitter=0.03)
+    for seed in range(3):
+        options = {"instruction": TimerEnv.make_instruction(seconds, take_off=True)}
+        traj = expert_trajectory(env, seed, options=options)
+        last = traj.infos[-1]
+        assert len(traj.actions) < env.max_steps  # the take-off ended the episode
+        assert last["success"] and last["take_off"] and last["pot_taken_off"]
+        assert not last["pepper_in_pot"] and abs(last["wait_s"] - seconds) <= 0.1 * seconds
+    env.close()
+
+
+def test_taking_the_pot_off_early_fails(env):
+    options = {"instruction": TimerEnv.make_instruction(3, take_off=True)}
+    traj = expert_trajectory(env, 3, options=options)
+    last = replay_actions(env, 3, _without_wait_steps(traj, 15), options=options)[-1]
+    assert last["pot_taken_off"] and last["wait_early"] and not last["success"]
+
+
+def test_memoryless_replay_cannot_time_the_take_off(seen):
+    options = {"instruction": TimerEnv.make_instruction(3, take_off=True)}
+    traj = expert_trajectory(seen, 5, options=options)
+    policy = MemorylessPolicy([traj])
+    last = policy.rollout(seen, 5, max_steps=len(traj.actions) + 30, options=options)[-1]
+    assert last["pot_on_stove"] and not last["left_wait"] and not last["success"]
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "put the pot on the stove, wait three seconds",
+        "put the pot on the stove, wait three seconds, then put the pepper in the pot and take "
+        "the pot off the stove",
+    ],
+)
+def test_an_instruction_ends_with_the_pepper_or_the_take_off(env, text):
+    with pytest.raises(ValueError, match="exactly one of them"):
+        env.reset(seed=0, options={"instruction": text})
