@@ -37,7 +37,7 @@ from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.experts import HOVER, OPEN, Planner
 from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column
 
-SPONGE_HALF = (0.03, 0.02, 0.015)
+SPONGE_HALF = (0.045, 0.025, 0.02)  # 9 x 5 x 4 cm: a few pixels more in 32 px views
 PLATE_RADIUS, PLATE_HEIGHT = 0.07, 0.01
 
 
@@ -88,7 +88,7 @@ class RecallEnv(PandaTaskEnv):
         self.sponge = self.box(
             SPONGE_HALF, (*self.start_xy, SPONGE_HALF[2]), (0.95, 0.85, 0.2, 1.0), mass=0.05
         )
-        self.arm.make_graspable(self.sponge, grasp_width=0.05)
+        self.arm.make_graspable(self.sponge, grasp_width=0.06)
         self.on_plate = False
         self.returned = False
         self.return_error = -1.0
