@@ -18,6 +18,7 @@ from recat_rl.study import (
     ABLATION_PROFILES,
     EVAL_SEED,
     PROFILES,
+    TIMER_INSTRUCTION,
     StudyConfig,
     run_study,
     train_runs,
@@ -87,6 +88,15 @@ def test_the_demos_jitter_one_nominal_scene_and_the_seeds_are_recorded(study):
 def test_the_cpu_studies_evaluate_20_rollouts_from_random_scenes(cfg):
     assert cfg.episodes >= 20 and cfg.layout_seed is not None and cfg.layout_jitter > 0
     assert cfg.env_options("count")["instruction"] == SHORT_INSTRUCTION
+    timer = cfg.env_options("timer")["instruction"]
+    assert timer == TIMER_INSTRUCTION and "eight seconds" in timer and "off the stove" in timer
+    assert cfg.env_options("recall")["cue_slots"] == 3
+
+
+def test_the_full_study_keeps_the_papers_random_scenes():
+    full = PROFILES["full"]
+    assert full.layout_seed is None and "cue_slots" not in full.env_options("recall")
+    assert "instruction" not in full.env_options("timer")  # the task's default: the pepper
 
 
 def test_rerun_reuses_finished_work(study):
