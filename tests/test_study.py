@@ -67,11 +67,15 @@ def test_one_queue_of_workers_over_all_tasks_trains_what_one_process_trains(stud
     seconds = train_runs(pooled, cfg.runs())
     assert list(seconds) == cfg.runs()  # in the caller's order, whatever order they ran in
     for task, method in cfg.runs():
+        ran = read_json(tmp_path / task / method / "run_config.json")
+        assert Path(ran["data"]) == tmp_path / task / "demos"  # its own task's demonstrations
         alone = load_checkpoint(f"{cfg.out}/{task}/{method}").state_dict
         side_by_side = load_checkpoint(tmp_path / task / method).state_dict
         assert alone.keys() == side_by_side.keys()
-        for name, value in alone.items():  # float rounding aside (other tests' state)
-            torch.testing.assert_close(side_by_side[name], value, rtol=0, atol=1e-6)
+        # the same seeds: equal up to float rounding, which this process's earlier tests can
+        # change (CI's worker differed by up to 3e-6; other seeds differ by far more)
+        for name, value in alone.items():
+            torch.testing.assert_close(side_by_side[name], value, rtol=0, atol=1e-4)
 
 
 def test_the_demos_jitter_one_nominal_scene_and_the_seeds_are_recorded(study):
