@@ -6,7 +6,8 @@ stove, released. The robot must then keep its gripper still for T seconds, in a 
 :data:`LEAVE_RADIUS` from where it was when the wait started. Then the red pepper is put into
 the pot (released at most 2 cm above the pot's top, inside its rim), which ends the episode.
 Success: pot on the stove, a wait within ``T +/- tolerance * T`` (default tolerance 0.1, i.e.
-3 s +/- 0.3 s; the paper's real task is 30 s +/- 1 s), and the pepper in the pot.
+3 s +/- 0.3 s; the paper's real task is 30 s +/- 1 s), and the pepper in the pot (with the
+take-off ending below: the pot taken off the stove).
 
 Instruction: ``"put the pot on the stove, wait three seconds, then put the pepper in the pot"``;
 durations of 2 to 10 whole seconds are supported. Default episode limit:
@@ -173,6 +174,11 @@ class TimerEnv(PandaTaskEnv):
             and held == self.pot
             and pot[2] > STOVE_TOP + POT_HEIGHT / 2 + TAKE_OFF_HEIGHT
         )
+        return self.finished
+
+    @property
+    def finished(self) -> bool:
+        """Whether the instruction's last step is done: the pot taken off, or the pepper in it."""
         return self.pot_taken_off if self.take_off else self.pepper_in_pot
 
     def stage(self) -> dict[str, Any]:
@@ -196,8 +202,7 @@ class TimerEnv(PandaTaskEnv):
     @property
     def success(self) -> bool:
         stage = self.stage()
-        finished = self.pot_taken_off if self.take_off else self.pepper_in_pot
-        return bool(stage["pot_on_stove"] and stage["wait_ok"] and finished)
+        return bool(stage["pot_on_stove"] and stage["wait_ok"] and self.finished)
 
     def expert_plan(self, plan: Planner) -> None:
         """Pot to the stove, keep still for T (label ``"wait"``), pepper into the pot (or the pot
@@ -240,13 +245,16 @@ class TimerEnv(PandaTaskEnv):
             ['≈3 s wait', 'pepper in the pot']
             >>> [c.label for c in TimerEnv.stage_columns([{"take_off": True}])][4]
             'pot taken off'
+            >>> len(TimerEnv.stage_columns([])), len(TimerEnv.stage_columns([{}, {"take_off": True}]))
+            (6, 7)
         """
         t = uniform(episodes, "wait_target")
         wait = "correct wait" if t is None else f"≈{float(t):g} s wait"
+        take_off = [bool(e.get("take_off", False)) for e in episodes]
         finish = []
-        if any(not e.get("take_off", False) for e in episodes):
+        if not all(take_off) or not take_off:  # no episodes: the paper's pepper column
             finish.append(field_column("pepper_in_pot", "pepper in the pot"))
-        if any(e.get("take_off", False) for e in episodes):
+        if any(take_off):
             finish.append(field_column("pot_taken_off", "pot taken off"))
         return [
             field_column("pot_on_stove", "pot on stove"),
