@@ -58,15 +58,19 @@ def check_chunk_size(chunk_size: int | None) -> None:
         raise ValueError(f"chunk_size: expected a positive int or None, got {chunk_size!r}")
 
 
-def chunk_size_or_default(chunk_size: int | None) -> int:
-    """``chunk_size`` checked, or :data:`TORCH_CHUNK_SIZE` for ``None``.
+def chunk_size_or_default(chunk_size: int | None, steps: int | None = None) -> int:
+    """``chunk_size`` checked, or :data:`TORCH_CHUNK_SIZE` for ``None``; given the sequence's
+    ``steps``, at most that many (at least 1): a sequence shorter than a chunk is one chunk of its
+    own length, not padded to a full one (the chunked forms are exact for every chunk size; a
+    32-step chunk padded around one step cost Gated DeltaNet-2 as much as 25 steps).
 
     Examples:
-        >>> chunk_size_or_default(None), chunk_size_or_default(8)
-        (32, 8)
+        >>> chunk_size_or_default(None), chunk_size_or_default(8), chunk_size_or_default(None, 5)
+        (32, 8, 5)
     """
     check_chunk_size(chunk_size)
-    return TORCH_CHUNK_SIZE if chunk_size is None else chunk_size
+    size = TORCH_CHUNK_SIZE if chunk_size is None else chunk_size
+    return size if steps is None else max(1, min(size, steps))
 
 
 def segment_ids(reset: torch.Tensor | None, batch: int, time: int, device) -> torch.Tensor:

@@ -94,7 +94,7 @@ def decay_scan_chunked(
     """
     Bsz, T, _ = _check(q, k, v, log_a, state, time_axis=True)
     check_reset(reset, Bsz, T)
-    chunk_size = chunk_size_or_default(chunk_size)
+    chunk_size = chunk_size_or_default(chunk_size, T)
     fin = FiniteInputs((q, k, v, log_a), None if state is None else (state,), reset)
     state = None if state is None else fin.states[0]
     y, h = decay_scan_finite(*fin.inputs, state=state, reset=reset, chunk_size=chunk_size)

@@ -178,7 +178,7 @@ def gated_delta_rule_chunked(
     B, T, H, K = q.shape
     V = v.shape[-1]
     check_reset(reset, B, T)
-    torch_chunk = chunk_size_or_default(chunk_size)
+    torch_chunk = chunk_size_or_default(chunk_size, T)
     fast = fast_kernel("gated_deltanet", "chunked", backend, q)
     if fast is not None:
         return fast(

@@ -150,7 +150,7 @@ def gated_delta_rule2_chunked(
     B, T, H, K = q.shape
     V = v.shape[-1]
     check_reset(reset, B, T)
-    torch_chunk = chunk_size_or_default(chunk_size)
+    torch_chunk = chunk_size_or_default(chunk_size, T)
     fast = fast_kernel("gated_deltanet2", "chunked", backend, q)
     if fast is not None:
         return fast(

@@ -242,7 +242,7 @@ def mamba3_chunked(
     Bsz, T, H, P = x.shape
     N, S = B.shape[-1], angles.shape[-1]
     check_reset(reset, Bsz, T)
-    torch_chunk = chunk_size_or_default(chunk_size)  # checked before any kernel runs
+    torch_chunk = chunk_size_or_default(chunk_size, T)  # checked before any kernel runs
     fast = fast_kernel("mamba3", "chunked", backend, x)
     if fast is not None:
         kw = dict(D=D, state=state, reset=reset, chunk_size=chunk_size)
