@@ -14,7 +14,8 @@ between the previous and the next waypoint (joints and width), holding the last 
 Durations vary from episode to episode (and from one repetition of a motion to the next, like
 the paper's scoop durations): every segment is scaled by a factor drawn from
 ``clip(N(1, 0.15), 0.7, 1.4)`` and every repeated cycle by a second factor
-``clip(N(1, 0.15), 0.7, 1.4)``. Plans give their durations in steps at :data:`PLAN_HZ`; at
+``clip(N(1, 0.15), 0.7, 1.4)`` (``timing_noise=0``: every factor 1, the same durations in every
+episode and cycle). Plans give their durations in steps at :data:`PLAN_HZ`; at
 another control rate they are rescaled (``round(steps * control_hz / PLAN_HZ)``, at least 1), so
 the motions take the same time in fewer, longer actions.
 
@@ -58,18 +59,25 @@ class Waypoint:
 
 class Planner:
     """Builds waypoint lists with randomized durations (``steps`` at :data:`PLAN_HZ`, scaled by
-    ``rate = control_hz / PLAN_HZ``)."""
+    ``rate = control_hz / PLAN_HZ``, and by factors of standard deviation ``timing_noise``)."""
 
-    def __init__(self, rng: np.random.Generator, rate: float = 1.0) -> None:
+    def __init__(
+        self, rng: np.random.Generator, rate: float = 1.0, timing_noise: float = 0.15
+    ) -> None:
         if not rate > 0:
             raise ValueError(f"rate: expected control_hz / PLAN_HZ > 0, got {rate!r}")
+        if not 0 <= timing_noise < 1:
+            raise ValueError(
+                f"timing_noise: expected a standard deviation in [0, 1), got {timing_noise!r}"
+            )
         self.rng = rng
         self.rate = float(rate)
+        self.timing_noise = float(timing_noise)
         self.cycle = 1.0
         self.points: list[Waypoint] = []
 
     def factor(self) -> float:
-        return float(np.clip(self.rng.normal(1.0, 0.15), 0.7, 1.4))
+        return float(np.clip(self.rng.normal(1.0, self.timing_noise), 0.7, 1.4))
 
     def new_cycle(self) -> None:
         """Draw the speed factor shared by the next repeated motion."""
@@ -153,14 +161,16 @@ class ScriptedExpert:
         return action.astype(np.float32)
 
 
-def make_expert(env, seed: int | None = None) -> ScriptedExpert:
+def make_expert(env, seed: int | None = None, timing_noise: float = 0.15) -> ScriptedExpert:
     """The scripted expert for ``env`` (a task env or a wrapper of one), right after ``reset``:
-    the waypoints of its task's :meth:`~recat_rl.envs.base.PandaTaskEnv.expert_plan`."""
+    the waypoints of its task's :meth:`~recat_rl.envs.base.PandaTaskEnv.expert_plan`, with
+    durations drawn from ``seed`` (:class:`Planner`'s ``timing_noise``)."""
     base = getattr(env, "unwrapped", env)
     if not isinstance(base, PandaTaskEnv):
         raise ValueError(
             f"env: expected a Panda task env (PandaTaskEnv), got {type(base).__name__}"
         )
-    planner = Planner(np.random.default_rng(seed), rate=base.control_hz / PLAN_HZ)
+    rate = base.control_hz / PLAN_HZ
+    planner = Planner(np.random.default_rng(seed), rate=rate, timing_noise=timing_noise)
     base.expert_plan(planner)
     return ScriptedExpert(base, planner.points)
