@@ -22,7 +22,7 @@ TorchRL pieces used: ``SerialEnv`` / ``GymWrapper`` + ``InitTracker`` + the cell
 ``Collector``, ``ProbabilisticActor``, ``ValueOperator``, ``GAE`` and ``ClipPPOLoss``. The
 memory is shared by actor and critic; the loss runs in TorchRL's recurrent mode, so each cell
 replays whole ``[envs, time]`` rows with one scan (without the ``("next", state)`` grids, which
-no part of PPO reads).
+no part of PPO reads), once per minibatch for both heads (:func:`heads_loss`).
 """
 
 from __future__ import annotations
@@ -150,6 +150,30 @@ def build_agent(kind: str, obs_shape: torch.Size, num_actions: int, config: PPOC
     )
     critic = TensorDictSequential(body, value)
     return actor, critic, cell
+
+
+def heads_loss(actor, critic, config: PPOConfig) -> tuple[TensorDictSequential, ClipPPOLoss]:
+    """The body that :func:`build_agent`'s actor and critic share (embedding and memory) and a
+    ``ClipPPOLoss`` over their heads alone.
+
+    ``ClipPPOLoss(actor, critic)`` runs the body inside each network, so the memory's scan runs
+    twice per minibatch, forward and backward. Running ``body`` once on the minibatch (with
+    gradients) and this loss on its ``"features"`` gives the same loss and gradients with one
+    scan; the optimizer takes the body's parameters and the loss's.
+    """
+    body = critic.module[0]
+    if actor.module[0].module[0] is not body:
+        raise ValueError("actor, critic: expected build_agent's networks, sharing one body")
+    policy_head = ProbabilisticActor(
+        actor.module[0].module[-1],
+        in_keys=["logits"],
+        distribution_class=OneHotCategorical,
+        return_log_prob=True,
+    )
+    loss = ClipPPOLoss(
+        policy_head, critic.module[-1], clip_epsilon=0.2, entropy_coeff=config.entropy_coeff
+    )
+    return body, loss
 
 
 def make_base_env(task: str, num_envs: int, seed: int, num_cues: int = 2):
@@ -284,8 +308,9 @@ def train(
         average_gae=True,
         shifted=True,
     )
-    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=config.entropy_coeff)
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=config.lr)
+    body, loss_fn = heads_loss(actor, critic, config)
+    params = list(dict.fromkeys([*body.parameters(), *loss_fn.parameters()]))
+    optim = torch.optim.Adam(params, lr=config.lr)
     returns = EpisodeReturns(config.num_envs)
     seen, update_s, gae_s = 0, 0.0, 0.0
     start = time.perf_counter()
@@ -293,7 +318,7 @@ def train(
         t0 = time.perf_counter()
         returns.add(batch, seen)
         seen += batch.numel()
-        with without_next_state(loss_fn), set_recurrent_mode(True):
+        with without_next_state(body), set_recurrent_mode(True):
             with torch.no_grad():
                 if rollout_values:
                     next_values_from_rollout(batch, critic)
@@ -301,11 +326,12 @@ def train(
             gae_s += time.perf_counter() - t0
             for _ in range(config.epochs):
                 for rows in torch.randperm(config.num_envs).chunk(config.minibatches):
-                    loss = loss_fn(batch[rows])  # whole rows: time stays intact
+                    minibatch = body(batch[rows])  # whole rows: time stays intact
+                    loss = loss_fn(minibatch)
                     total = loss["loss_objective"] + loss["loss_critic"] + loss["loss_entropy"]
                     optim.zero_grad()
                     total.backward()
-                    torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), 1.0)
+                    torch.nn.utils.clip_grad_norm_(params, 1.0)
                     optim.step()
         collector.update_policy_weights_()
         update_s += time.perf_counter() - t0
