@@ -1,8 +1,9 @@
 """Scripted experts with privileged state: joint-space waypoint plans solved by IK.
 
 Each task plans its own expert (:meth:`~recat_rl.envs.base.PandaTaskEnv.expert_plan`, with the
-:class:`Planner` of this module); :func:`make_expert` runs it. An expert reads the task's privileged layout (object positions, the instruction's count or
-duration) right after ``reset`` and plans a list of :class:`Waypoint` s: a grasp-point position
+:class:`Planner` of this module); :func:`make_expert` runs it. An expert reads the task's
+privileged layout (object positions, the instruction's count or duration) right after
+``reset`` and plans a list of :class:`Waypoint` s: a grasp-point position
 (the gripper pointing down), a gripper width and a duration in control steps. Each waypoint is
 turned into joint targets by :meth:`~recat_rl.envs.robot.Panda.solve_ik` (deterministic: every
 solve starts from the home posture, so the same position always gives the same joints), and the
@@ -104,7 +105,7 @@ class Planner:
         self.points.append(Waypoint(last.xyz, width, int(steps), label))
 
     def pick(self, xy, z: float, lift_label: str = "", lift: float = HOVER) -> None:
-        """Hover over ``xy``, descend to ``z``, close, lift to ``lift`` (labelled ``lift_label``)."""
+        """Hover over ``xy``, descend to ``z``, close, lift to ``lift`` (label ``lift_label``)."""
         self.go(*xy, HOVER, OPEN, 18)
         self.go(*xy, z, OPEN, 10)
         self.go(*xy, z, CLOSED, 5)

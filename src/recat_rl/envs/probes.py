@@ -8,11 +8,12 @@ the episode start are marked as empty) and plays the expert action recorded at t
 step whose key is within ``tol`` of it in proprioception (max-abs: joint positions and width in
 their units) and within ``pixel_tol`` in every pixel (in ``[0, 1]``; the default
 :data:`PIXEL_TOL` is above the renderer's flicker of one grey level in a still scene, which
-would otherwise tell the steps of a wait apart), else at the nearest one in that scale. :class:`MemorylessPolicy` is the
-window of one frame. Where the same key precedes different expert actions (after scoop 1 and
-scoop N; early and late in a wait; on the plate for two start positions) it must pick one of
-them, and replaying it in closed loop fails the task; where the window reaches back to what
-tells them apart, it succeeds: the task then asks for no more memory than that window.
+would otherwise tell the steps of a wait apart), else at the nearest one in that scale.
+:class:`MemorylessPolicy` is the window of one frame. Where the same key precedes different
+expert actions (after scoop 1 and scoop N; early and late in a wait; on the plate for two start
+positions) it must pick one of them, and replaying it in closed loop fails the task; where the
+window reaches back to what tells them apart, it succeeds: the task then asks for no more
+memory than that window (``benchmarks/memory_demand.py``).
 
 Examples:
     >>> from recat_rl.envs.count import CountEnv
