@@ -61,8 +61,8 @@ def check_chunk_size(chunk_size: int | None) -> None:
 def chunk_size_or_default(chunk_size: int | None, steps: int | None = None) -> int:
     """``chunk_size`` checked, or :data:`TORCH_CHUNK_SIZE` for ``None``; given the sequence's
     ``steps``, at most that many (at least 1): a sequence shorter than a chunk is one chunk of its
-    own length, not padded to a full one (the chunked forms are exact for every chunk size; a
-    32-step chunk padded around one step cost Gated DeltaNet-2 as much as 25 steps).
+    own length, not padded to a full one (the chunked forms are exact for every chunk size, and
+    a padded chunk costs a full chunk's work: TorchRL's shifted GAE hands over one-step pieces).
 
     Examples:
         >>> chunk_size_or_default(None), chunk_size_or_default(8), chunk_size_or_default(None, 5)
