@@ -21,7 +21,7 @@ give the same episode), a demonstration and a rollout from each; for
 recall the demonstrations of two start positions with the same plate, both replayed (the
 lookup's first match is the first start's, so the second start is the test).
 
-Writes ``benchmarks/results/memory_demand.json`` and prints a table (about nine minutes on 2 cores)::
+Writes ``benchmarks/results/memory_demand.json`` and prints a table (about nine minutes)::
 
     python benchmarks/memory_demand.py
 """
