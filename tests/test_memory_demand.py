@@ -71,3 +71,19 @@ def test_no_lookup_within_the_short_history_window_times_the_wait(pixel_tol):
     assert last["pot_on_stove"] and short["pot_on_stove"]
     assert not short["success"]
     assert last["success"] == (pixel_tol is not None)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"window": 0}, "window: expected an int >= 1, got 0"),
+        ({"stride": 2.5}, "stride: expected an int >= 1, got 2.5"),
+        ({"trajectories": []}, "at least one expert trajectory"),
+    ],
+)
+def test_a_lookup_refuses_bad_windows_and_no_demonstrations(kw, match):
+    env = CountEnv(render_images=False, control_hz=STUDY.control_hz)
+    demo = expert_trajectory(env, 0, max_steps=3)
+    env.close()
+    with pytest.raises(ValueError, match=match):
+        HistoryLookupPolicy(**{"trajectories": [demo], **kw})

@@ -119,8 +119,15 @@ class HistoryLookupPolicy:
         tol: float = 1e-3,
         pixel_tol: float = PIXEL_TOL,
     ) -> None:
-        if window < 1 or stride < 1:
-            raise ValueError(f"window, stride: expected >= 1, got {window!r}, {stride!r}")
+        for name, value in (("window", window), ("stride", stride)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+        if not trajectories or not all(t.observations for t in trajectories):
+            raise ValueError(
+                "trajectories: expected at least one expert trajectory, each with observations "
+                "(expert_trajectory), got "
+                f"{[len(t.observations) for t in trajectories]} observations"
+            )
         self.window, self.stride = window, stride
         first = trajectories[0].observations[0]
         proprio = first["observation"]["proprio"].size
