@@ -87,6 +87,10 @@ from recat_rl.workers import worker_pool
 
 EVAL_SEED = 10_000
 """reset seed of evaluation rollout 0 (rollout i uses ``EVAL_SEED + i``)"""
+VALIDATION_SEED = 20_000
+"""reset seed of validation rollout 0: settings such as :attr:`StudyConfig.execute` are chosen
+on rollouts from ``VALIDATION_SEED + i``, apart from the demonstrations and from the
+evaluation's seeds (``benchmarks/execute_horizon.py``)"""
 REFERENCE_HZ = 15.0
 """the control rate at which the methods' step counts (``history_stride``) are given"""
 TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True)
@@ -148,13 +152,17 @@ class StudyConfig:
     on 2 cores two 1-thread trainings side by side take the time of the longer one"""
     checkpoints: int = 4
     """checkpoints per training, every ``steps // checkpoints`` steps, all kept"""
+    execute: int | None = None
+    """k: actions executed from each sampled chunk before the next, for every method (None: the
+    preset's, the paper's k=4); at most the chunk's horizon K=16"""
 
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
         return [(task, method) for task in self.tasks for method in self.methods]
 
     def policy_config(self, method: str) -> PolicyConfig:
-        """The method's policy; a short history keeps its window in seconds at ``control_hz``."""
+        """The method's policy; a short history keeps its window in seconds at ``control_hz``;
+        ``execute`` (when given) sets every method's actions per chunk."""
         base = PolicyConfig(
             preset=self.preset,
             encoder=EncoderConfig(image_size=self.image_size),
@@ -162,7 +170,10 @@ class StudyConfig:
         )
         cfg = method_config(method, base)
         stride = max(1, round(cfg.memory.history_stride * self.control_hz / REFERENCE_HZ))
-        return cfg.override({"memory.history_stride": stride})
+        changes: dict[str, Any] = {"memory.history_stride": stride}
+        if self.execute is not None:
+            changes["decoder.execute"] = self.execute
+        return cfg.override(changes)
 
     def env_options(self, task: str) -> dict[str, Any]:
         """The options of ``task``'s envs, the same in collection and evaluation."""
