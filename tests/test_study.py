@@ -144,9 +144,16 @@ def test_a_study_without_checkpoints_fails_before_any_work(tmp_path, capsys):
 
 
 def test_the_quick_ablations_are_the_demos_recipe_with_every_ablation():
+    """The demo's recipe, at the quick table's (and the paper's) k = 4 actions per chunk; the
+    demo executes whole chunks (k = 16, chosen on count's validation starts)."""
     quick = ABLATION_PROFILES["quick"]
     recipe = {"out": quick.out, "methods": quick.methods, "videos": quick.videos}
-    assert dataclasses.replace(DEMO, **recipe) == quick
+    assert (DEMO.execute, quick.execute, quick.policy_config("recat").decoder.execute) == (
+        16,
+        None,
+        4,
+    )
+    assert dataclasses.replace(DEMO, **recipe, execute=None) == quick
     assert {"recat", "recurrent_only", "attention_only", "depth2"} <= set(quick.methods)
     d_states = {quick.policy_config(m).memory.d_state for m in quick.methods}
     assert {16, 64, 128} <= d_states  # the issue's sweep; the tiny preset's is 16

@@ -8,7 +8,8 @@ The study of :mod:`recat_rl.study` with two methods on one task:
 2. train the ReCAT policy and the same policy without memory (``recat-rl train``);
 3. evaluate both on ``episodes`` held-out starts (``recat-rl eval``: reset seeds from 10_000
    on; the demonstrations use seeds from 0, so no rollout starts where a demonstration did),
-   and print the paper-style stage-wise comparison.
+   each policy executing every sampled chunk whole (k = 16 actions, see :data:`DEMO`), and
+   print the paper-style stage-wise comparison.
 
 Everything lands under ``--out`` (default ``runs/demo``): ``count/demos/``, ``count/recat/``
 and ``count/no_memory/`` (runs with checkpoints and ``eval/``), ``table.md`` and
@@ -40,7 +41,15 @@ DEMO = StudyConfig(
     episodes=20,
     threads=1,
     train_workers=2,
+    execute=16,
 )
+"""The demo's study. Every method executes the whole sampled chunk (``execute=16``: K = 16
+actions, 3.2 s at 5 Hz; the memory advances at every step) instead of the paper's k = 4 (0.8 s
+at 5 Hz), chosen on validation starts (``benchmarks/execute_horizon.py``,
+``benchmarks/results/execute_horizon.json``): at k = 4 the demo's policies hesitated over the
+pad with the scoop in hand until the episode ran out (ReCAT 32/40, 5 rollouts out of time); at
+k = 16 ReCAT put it down every time (40/40) and the memoryless policy still miscounted (9/40).
+The quick table keeps k = 4: there recall lost with k = 16 (``execute_horizon_quick.json``)."""
 
 
 def _cli(argv: list[str] | None, prog: str) -> StudyConfig:
