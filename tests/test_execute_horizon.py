@@ -68,3 +68,11 @@ def test_validation_seeds_used_by_the_study_are_refused(study, tmp_path, monkeyp
     monkeypatch.setattr(sys, "argv", ["execute_horizon.py", "--episodes", "1", "--name", "x"])
     with pytest.raises(SystemExit, match=r"recall: validation seeds \[20000\] are also study"):
         execute_horizon.main()
+
+
+def test_a_study_refuses_runs_trained_with_another_k(study):
+    with pytest.raises(
+        ValueError, match=r"\(decoder.execute: trained 2, asked 3\); give another --out"
+    ):
+        run_study(dataclasses.replace(study, execute=3))
+    run_study(study)  # the same options: reused

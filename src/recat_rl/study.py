@@ -22,7 +22,9 @@
    verdict.
 
 Everything resumes: collection continues, a finished training run is reused, an unfinished one
-resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back. The
+resumes from its checkpoint, a finished evaluation (its ``eval_info.json``) is read back; a run
+trained with another policy than the study asks for (e.g. another ``execute``) is refused
+before any work (:func:`check_trained_as_asked`). The
 wall time adds up over invocations: ``<out>/wall_s.json`` holds the seconds spent so far
 (rewritten after every stage), so ``table.json``'s ``wall_time.total_s`` of a resumed or
 re-run study is the whole study's, and ``this_invocation_s`` the last call's.
@@ -226,6 +228,27 @@ def collect_demos(cfg: StudyConfig, task: str) -> Path:
     return data
 
 
+def check_trained_as_asked(run: Path, policy: PolicyConfig) -> None:
+    """Refuse to reuse the run folder ``run`` when its policy differs from ``policy`` in a field
+    that ``policy`` sets (the fields left ``None``, given by the preset or the data at training,
+    are not compared): a study rerun with other options over an old ``out`` would otherwise
+    report the old policies under the new options. The ``ValueError`` names each field, the
+    value trained and the value asked."""
+    saved = json.loads((run / "run_config.json").read_text())["policy"]
+    trained = PolicyConfig.from_dict(saved).flat_dict()
+    differ = {
+        k: (trained.get(k), v)
+        for k, v in policy.flat_dict().items()
+        if v is not None and trained.get(k) != v
+    }
+    if differ:
+        fields = ", ".join(f"{k}: trained {a!r}, asked {b!r}" for k, (a, b) in differ.items())
+        raise ValueError(
+            f"{run}: trained with another policy than this study asks for ({fields}); give "
+            "another --out, or remove the run to train it again"
+        )
+
+
 def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
     ckpt = latest_checkpoint(run)
     if ckpt is not None and load_checkpoint(ckpt).trainer_state["step"] >= cfg.steps:
@@ -334,6 +357,9 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     """Run the study (module docstring); returns what ``table.json`` holds."""
     for method in cfg.methods:
         cfg.policy_config(method)  # fail on an unknown method before any work
+    for task, method in cfg.runs():  # and on a run trained with another policy
+        if latest_checkpoint(Path(cfg.out) / task / method) is not None:
+            check_trained_as_asked(Path(cfg.out) / task / method, cfg.policy_config(method))
     if cfg.checkpoints < 1:
         raise ValueError(f"checkpoints: expected a positive int, got {cfg.checkpoints}")
     if cfg.threads is not None:
