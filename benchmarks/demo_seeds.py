@@ -10,6 +10,11 @@ too: the training step count is fixed, so the success rates do not depend on it)
 
     python benchmarks/demo_seeds.py                 # seeds 0, 1, 2
     python benchmarks/demo_seeds.py --seeds 3 4
+    python benchmarks/demo_seeds.py --seeds 1 2 --name demo_seeds_k16   # beside the first file
+
+``--name NAME`` writes ``benchmarks/results/NAME.json`` and runs in ``runs/NAME_seed<s>``
+(the default name keeps ``runs/demo_seed<s>``), so that a rerun on other code keeps the
+earlier file and folders.
 """
 
 from __future__ import annotations
@@ -48,17 +53,20 @@ def seed_row(seed: int, table: dict) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--name", default="demo_seeds", help="results file stem (and run folders)")
     args = p.parse_args()
+    folder = "demo_seed" if args.name == "demo_seeds" else f"{args.name}_seed"
     rows = []
     for seed in args.seeds:
-        out = Path(f"runs/demo_seed{seed}")
+        out = Path(f"runs/{folder}{seed}")
         demo(["--seed", str(seed), "--out", str(out)])
         rows.append(seed_row(seed, json.loads((out / "table.json").read_text())))
         over = {m: [r["methods"][m]["success_rate"] for r in rows] for m in rows[0]["methods"]}
+        seeds = " ".join(map(str, args.seeds))
         path = write_results(
-            "demo_seeds",
+            args.name,
             dict(
-                command="python benchmarks/demo_seeds.py --seeds " + " ".join(map(str, args.seeds)),
+                command=f"python benchmarks/demo_seeds.py --seeds {seeds} --name {args.name}",
                 seeds=[r["seed"] for r in rows],
                 per_seed=rows,
                 over_seeds={
