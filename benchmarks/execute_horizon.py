@@ -91,7 +91,12 @@ def main() -> None:
         seeds = study_seeds(cfg, task)
         used = validation & (set(seeds["demonstration"]) | set(seeds["evaluation"]))
         if used:
-            raise SystemExit(f"{task}: validation seeds {sorted(used)} are also study seeds")
+            raise SystemExit(
+                f"{task}: validation seeds {sorted(used)} are also study seeds (demonstrations "
+                f"or evaluation); expected validation starts {VALIDATION_SEED} .. "
+                f"{VALIDATION_SEED + args.episodes - 1} that the study never used: a study "
+                f"seed or --episodes that keeps them apart"
+            )
     torch.set_num_threads(cfg.threads or 1)
     start, rows = time.perf_counter(), []
     for task in tasks:
