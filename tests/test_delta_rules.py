@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 from recat_rl.nn.mixers.gated_deltanet import GatedDeltaNet
 from recat_rl.nn.mixers.gated_deltanet2 import GatedDeltaNet2
+from recat_rl.ops import gated_delta_rule2 as gdn2_ops
 from recat_rl.ops.gated_delta_rule import gated_delta_rule_chunked, gated_delta_rule_step
 from recat_rl.ops.gated_delta_rule2 import gated_delta_rule2_chunked, gated_delta_rule2_step
 
@@ -120,6 +121,81 @@ def test_kernel_gradients_finite_with_strong_decay(rule):
     assert torch.isfinite(o).all() and torch.isfinite(s).all()
     for a in args:
         assert torch.isfinite(a.grad).all()
+
+
+# -- Gated DeltaNet-2's decayed scores: the factored and the blocked form -----------------------
+def scores_by_definition(x, k, G, pair):
+    """``sum_c x_tc k_jc exp(G_tc - G_jc)`` over every pair, zero where ``pair`` is false."""
+    E = torch.exp(G.unsqueeze(-2) - G.unsqueeze(-3)).masked_fill(~pair.unsqueeze(-1), 0.0)
+    return (x.unsqueeze(-2) * k.unsqueeze(-3) * E).sum(-1)
+
+
+@pytest.fixture(params=["factored", "blocked"])
+def scores_form(request, monkeypatch):
+    """Run a test with either form of ``decayed_scores`` (the factored one when ``|G| <= 80``)."""
+    if request.param == "blocked":
+        monkeypatch.setattr(gdn2_ops, "FACTORED_RANGE", -1.0)
+    else:
+        monkeypatch.setattr(gdn2_ops, "FACTORED_RANGE", float("inf"))
+    return request.param
+
+
+@pytest.mark.parametrize("C", [1, 8, 13, 32])
+def test_decayed_scores_equal_the_definition(scores_form, C):
+    gen = torch.Generator().manual_seed(C)
+    shape = (2, 3, C, K)
+    x1, x2, k = (torch.randn(*shape, dtype=torch.float64, generator=gen) for _ in range(3))
+    G = (-2 * torch.rand(*shape, dtype=torch.float64, generator=gen)).cumsum(-2)
+    episode = (torch.rand(2, 1, C, generator=gen) < 0.2).cumsum(-1)
+    pair = (episode.unsqueeze(-1) == episode.unsqueeze(-2)) & torch.ones(C, C).tril().bool()
+    for x, out in zip((x1, x2), gdn2_ops.decayed_scores((x1, x2), k, G, pair), strict=True):
+        assert rel_rms(out, scores_by_definition(x, k, G, pair)) <= 1e-12
+
+
+def test_decayed_scores_choose_the_factored_form_only_within_its_range(monkeypatch):
+    """Decays stronger than FACTORED_RANGE per chunk take the blocked form (whose exponents are
+    all differences): in float32 the scores still equal the definition and stay finite."""
+    seen = []
+    blocked_diag = gdn2_ops.masked_exp  # called only by the blocked form
+
+    def spy(*a):
+        seen.append("blocked")
+        return blocked_diag(*a)
+
+    monkeypatch.setattr(gdn2_ops, "masked_exp", spy)
+    C = 32
+    x, k = torch.randn(2, C, K), torch.randn(2, C, K)
+    pair = torch.ones(C, C).tril().bool()
+    for per_step, form in ((1.0, "factored"), (4.0, "blocked")):  # 32 or 128 over the chunk
+        seen.clear()
+        G = torch.full((2, C, K), -per_step).cumsum(-2)
+        (out,) = gdn2_ops.decayed_scores((x,), k, G, pair)
+        assert ("blocked" in seen) == (form == "blocked")
+        ref = scores_by_definition(x.double(), k.double(), G.double(), pair)
+        assert torch.isfinite(out).all() and rel_rms(out.double(), ref) <= 1e-5
+
+
+@pytest.mark.parametrize("with_reset", [False, True])
+def test_gdn2_either_scores_form_equals_step_loop(scores_form, with_reset):
+    chunked, step = KERNELS["gdn2"]
+    args, state = inputs("gdn2", 2, 70, torch.float64)
+    reset = random_reset(2, 70) if with_reset else None
+    o, s = chunked(*args, state=state, reset=reset, chunk_size=32)
+    o_ref, s_ref = kernel_loop(step, args, state, reset)
+    assert rel_rms(o, o_ref) <= 1e-10 and rel_rms(s, s_ref) <= 1e-10
+
+
+def test_gdn2_gradcheck_either_scores_form(scores_form):
+    chunked, _ = KERNELS["gdn2"]
+    args, state = inputs("gdn2", 1, 20, torch.float64, seed=4)
+    args = [a.clone().requires_grad_() for a in (*args, state)]
+    reset = torch.zeros(1, 20, dtype=torch.bool)
+    reset[0, 11] = True
+
+    def f(*xs):
+        return chunked(*xs[:-1], state=xs[-1], reset=reset, chunk_size=16)
+
+    assert torch.autograd.gradcheck(f, args, fast_mode=True)
 
 
 @pytest.mark.parametrize("T", [1, 65, 130])

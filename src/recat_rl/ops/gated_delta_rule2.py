@@ -21,12 +21,14 @@ decay ``Gam_t = sum_{s<=t} g_s`` (a ``K``-vector) and ``E_tj = exp(Gam_t - Gam_j
     S_C = (Diag(e^{Gam_C}) - Kd^T W) S_0 + Kd^T U0,   Kd_j = e^{Gam_C - Gam_j} * k_j
 
 with ``U0 = (I+A)^{-1} (w*V)`` and ``W = (I+A)^{-1} (e^Gam * b * K)``. As in Kimi Delta Attention
-the decay is per key channel, so ``A`` and ``P`` are not plain matmuls: :func:`decayed_scores`
-forms them in row blocks of ``SUB_BLOCK`` steps, pairwise inside a diagonal block and as one
-matmul below it, split at the step ``r`` before the block:
-``Gam_t - Gam_j = (Gam_t - Gam_r) + (Gam_r - Gam_j)``. Every exponent is a difference
-``Gam_i - Gam_j`` with ``i >= j``, never ``exp(-Gam)`` alone, so nothing overflows however strong
-the decay (the decay must be ``<= 0``). Resets use the same episode masks as the gated delta rule,
+the decay is per key channel, so ``A`` and ``P`` are not plain matmuls. :func:`decayed_scores`
+forms them as one matmul of ``x_t e^{Gam_t}`` and ``k_j e^{-Gam_j}`` when every chunk's
+cumulative decay stays within :data:`FACTORED_RANGE` (both factors then finite and normal in
+float32: the usual case); otherwise in row blocks of ``SUB_BLOCK`` steps, pairwise inside a
+diagonal block and as one matmul below it, split at the step ``r`` before the block:
+``Gam_t - Gam_j = (Gam_t - Gam_r) + (Gam_r - Gam_j)``, where every exponent is a difference
+``Gam_i - Gam_j`` with ``i >= j``. Either way nothing overflows however strong the decay (the
+decay must be ``<= 0``). Resets use the same episode masks as the gated delta rule,
 so sums and gradients stay finite; non-finite inputs are handled as there
 (:mod:`recat_rl.ops.nonfinite`), and so are the dtypes (:mod:`recat_rl.ops.precision`).
 
@@ -65,7 +67,11 @@ from recat_rl.ops.gated_delta_rule import (
 from recat_rl.ops.nonfinite import FiniteInputs
 from recat_rl.ops.precision import compute_dtype
 
-SUB_BLOCK = 8  # rows per block of decayed_scores
+SUB_BLOCK = 8  # rows per block of decayed_scores' blocked form
+# The largest |cumulative log decay| inside a chunk for which decayed_scores factors exp(G_t - G_j)
+# into exp(G_t) * exp(-G_j): e^-80 ~ 1.8e-35 is still a normal float32 and K * e^80 (< 1e37 for
+# K <= 128) still finite, so neither factor nor a sum of K products loses or overflows.
+FACTORED_RANGE = 80.0
 
 
 def _check_args(q, k, v, log_decay, erase, write, state, lead: tuple[str, ...]) -> None:
@@ -84,32 +90,43 @@ def _check_args(q, k, v, log_decay, erase, write, state, lead: tuple[str, ...]) 
 
 
 def decayed_scores(
-    x: torch.Tensor, k: torch.Tensor, G: torch.Tensor, pair: torch.Tensor, block: int = SUB_BLOCK
-) -> torch.Tensor:
-    """``out[..., t, j] = sum_c x_tc k_jc exp(G_tc - G_jc)`` where ``pair[..., t, j]`` (``j <= t``),
-    else 0; ``x [..., C, K]`` (extra leading dims broadcast), ``k, G [..., C, K]``.
+    xs: tuple[torch.Tensor, ...],
+    k: torch.Tensor,
+    G: torch.Tensor,
+    pair: torch.Tensor,
+    block: int = SUB_BLOCK,
+) -> tuple[torch.Tensor, ...]:
+    """For each ``x`` in ``xs``: ``out[..., t, j] = sum_c x_tc k_jc exp(G_tc - G_jc)`` where
+    ``pair[..., t, j]`` (``j <= t``), else 0; ``x, k, G [..., C, K]``, ``pair`` broadcasting to
+    ``[..., C, C]``.
 
-    Rows are taken in blocks of ``block`` steps. Inside a diagonal block the decays are formed
-    pairwise (``[block, block, K]``, exponents masked to ``j <= t``). Below it, with ``r`` the
-    last step before the row block, ``G_t - G_j = (G_t - G_r) + (G_r - G_j)`` with both parts
-    ``<= 0``, so the block is one matmul of decayed rows and columns without any overflow.
+    If ``|G| <= FACTORED_RANGE`` everywhere (``G`` is cumulative from the chunk start), the
+    scores are one matmul of ``x e^G`` and ``k e^-G``. Otherwise rows are taken in blocks of
+    ``block`` steps: inside a diagonal block the decays are formed pairwise (``[block, block,
+    K]``, exponents masked to ``j <= t``) and contracted with every ``x`` in one matmul; below it,
+    with ``r`` the last step before the row block, ``G_t - G_j = (G_t - G_r) + (G_r - G_j)``
+    with both parts ``<= 0``, one matmul of decayed rows and columns.
     """
-    C = x.shape[-2]
+    X = torch.stack(xs)  # [S, ..., C, K]
+    if bool(G.abs().amax() <= FACTORED_RANGE):
+        scores = (X * G.exp()) @ (k * torch.exp(-G)).transpose(-1, -2)
+        return torch.where(pair, scores, scores.new_zeros(())).unbind(0)
+    C = X.shape[-2]
     rows = []
     for i0 in range(0, C, block):
         i1 = min(i0 + block, C)
-        xi, ki, Gi = x[..., i0:i1, :], k[..., i0:i1, :], G[..., i0:i1, :]
+        Xi, ki, Gi = X[..., i0:i1, :], k[..., i0:i1, :], G[..., i0:i1, :]
         E = masked_exp(Gi.unsqueeze(-2) - Gi.unsqueeze(-3), pair[..., i0:i1, i0:i1, None])
-        diag = (xi.unsqueeze(-2) * ki.unsqueeze(-3) * E).sum(-1)
+        diag = ((E * ki.unsqueeze(-3)) @ Xi.movedim(0, -1)).movedim(-1, 0)  # [S, ..., t, j]
         parts = [diag, diag.new_zeros(*diag.shape[:-1], C - i1)]
         if i0:
             r = G[..., i0 - 1 : i0, :]
-            left = xi * torch.exp(Gi - r)
+            left = Xi * torch.exp(Gi - r)
             right = k[..., :i0, :] * torch.exp(r - G[..., :i0, :])
             below = left @ right.transpose(-1, -2)
             parts.insert(0, torch.where(pair[..., i0:i1, :i0], below, below.new_zeros(())))
         rows.append(torch.cat(parts, dim=-1))
-    return torch.cat(rows, dim=-2)
+    return torch.cat(rows, dim=-2).unbind(0)
 
 
 def gated_delta_rule2_chunked(
@@ -175,7 +192,7 @@ def gated_delta_rule2_chunked(
     m = EpisodeMasks(reset, B, T, torch_chunk, q.device)
 
     G = g.cumsum(-2)  # [B, H, N, C, K]
-    A, P = decayed_scores(torch.stack([b * k, q]), k, G, m.pair)
+    A, P = decayed_scores((b * k, q), k, G, m.pair)
     A = A.tril(-1)
     decay_in = masked_exp(G, m.from_start.unsqueeze(-1))
     U0, W = solve_unit_lower(A, torch.cat([w * v, decay_in * b * k], -1)).split([V, K], dim=-1)
