@@ -247,6 +247,19 @@ class EpisodeReturns:
         return sum(r for _, r in self.finished[-n:]) / n
 
 
+def without_next_states(batch, cell):
+    """``batch`` without the collector's ``("next", state)`` entries of ``cell``'s primer.
+
+    The update reads the stored state at each row's start and at its inner episode starts,
+    never the next states (recurrent mode, ``without_next_state``), but every minibatch's
+    ``batch[rows]`` would copy them: a recat cell's state is 16-40x GRUModule's 128 floats per
+    step, so dropping them once per batch removes most of what minibatching copies."""
+    if not hasattr(cell, "make_tensordict_primer"):  # no memory, no state
+        return batch
+    keys = cell.make_tensordict_primer().primers.keys(True, True)
+    return batch.exclude(*(("next", *((k,) if isinstance(k, str) else k)) for k in keys))
+
+
 def next_values_from_rollout(batch, critic, value_key: str = "state_value") -> None:
     """Set ``("next", value_key)`` of a collected ``[envs, time]`` batch from its own values.
 
@@ -324,6 +337,7 @@ def train(
                     next_values_from_rollout(batch, critic)
                 advantage(batch)
             gae_s += time.perf_counter() - t0
+            batch = without_next_states(batch, memory)
             for _ in range(config.epochs):
                 for rows in torch.randperm(config.num_envs).chunk(config.minibatches):
                     minibatch = body(batch[rows])  # whole rows: time stays intact

@@ -132,7 +132,7 @@ def test_heads_loss_on_the_body_run_once_equals_clippposs_over_both_networks(cel
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
-    from ppo_memory_cells import PPOConfig, build_agent, heads_loss, make_env
+    from ppo_memory_cells import PPOConfig, build_agent, heads_loss, make_env, without_next_states
     from recat_rl.modules.recurrent import without_next_state
 
     torch.manual_seed(0)
@@ -148,11 +148,11 @@ def test_heads_loss_on_the_body_run_once_equals_clippposs_over_both_networks(cel
     params = list(dict.fromkeys([*full.parameters(), *body.parameters(), *heads.parameters()]))
     assert {id(p) for p in full.parameters()} == {id(p) for p in params}
 
-    def loss_and_grads(run):
+    def loss_and_grads(run, data=batch):
         for p in params:
             p.grad = None
         with without_next_state(body), set_recurrent_mode(True):
-            out = run(batch[:2])
+            out = run(data[:2])
             total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
             total.backward()
         return total.detach(), [p.grad.clone() for p in params]
@@ -161,7 +161,16 @@ def test_heads_loss_on_the_body_run_once_equals_clippposs_over_both_networks(cel
         GAE(gamma=0.99, lmbda=0.95, value_network=critic, shifted=True)(batch)
     expected, expected_grads = loss_and_grads(full)
     got, grads = loss_and_grads(lambda td: heads(body(td)))
-    torch.testing.assert_close(got, expected)
+    trimmed = without_next_states(batch, cell_)  # what train() minibatches
+    state_keys = list(cell_.make_tensordict_primer().primers.keys(True, True))
+    assert all(k in batch["next"].keys(True) for k in state_keys)
+    assert not any(k in trimmed["next"].keys(True) for k in state_keys)
+    assert all(k in trimmed.keys(True) for k in state_keys)  # the stored states stay
+    for got, grads in (
+        loss_and_grads(lambda td: heads(body(td))),
+        loss_and_grads(lambda td: heads(body(td)), trimmed),
+    ):
+        torch.testing.assert_close(got, expected)
+        for g, e in zip(grads, expected_grads, strict=True):
+            torch.testing.assert_close(g, e, atol=1e-6, rtol=1e-5)
     assert all(g.abs().sum() > 0 for g in expected_grads)  # the body's parameters learn too
-    for g, e in zip(grads, expected_grads, strict=True):
-        torch.testing.assert_close(g, e, atol=1e-6, rtol=1e-5)
