@@ -138,15 +138,18 @@ def test_finite_check_reads_no_step_mask_on_a_clean_call():
     assert fin.bad.shape == (2, 5, 3) and not fin.bad.any()
 
 
-def test_finite_inputs_whose_sum_overflows_take_the_exact_path():
-    """Finite entries whose float64 sum overflows are not taken for bad ones: the call takes the
-    masking path, masks nothing and returns the values unchanged."""
+def test_huge_finite_inputs_are_finite():
+    """Entries near the dtype's largest value are finite, and every one of them: ``all_finite``
+    reads each tensor's extremes (a sum of them would overflow), so the call passes them
+    through untouched, and one infinity or NaN among them is still found."""
     from recat_rl.ops.nonfinite import FiniteInputs, all_finite
 
     x = torch.full((1, 4, 1), 1e308, dtype=torch.float64)
-    assert not all_finite(x)  # the sum is inf although every entry is finite
+    assert all_finite(x, -x)
     fin = FiniteInputs((x,), None, None)
-    assert not fin.clean and not fin.bad.any()
-    assert torch.equal(fin.inputs[0], x)
-    y, s = fin.finish(fin.inputs[0], torch.zeros(1, 1))
-    assert torch.equal(y, x) and torch.isfinite(s).all()
+    assert fin.clean and fin.inputs[0] is x
+    for bad in (float("inf"), -float("inf"), float("nan")):
+        y = x.clone()
+        y[0, 2, 0] = bad
+        assert not all_finite(x, y) and not all_finite(y)
+    assert all_finite(torch.empty(0), x)  # an empty tensor has no bad entry

@@ -160,3 +160,48 @@ def test_bad_input_names_the_argument():
         mamba3_chunked(**{**m, "A": m["A"][0, 0]})  # per token, not per head
     with pytest.raises(ValueError, match="state: expected a Mamba3State"):
         mamba3_chunked(**m, state=torch.zeros(B, H, P, N))
+
+
+@pytest.mark.parametrize("groups,heads", [(1, 4), (2, 6), (3, 3)])
+@pytest.mark.parametrize("with_reset", [False, True])
+def test_grouped_b_c_equal_the_same_b_c_repeated_per_head(groups, heads, with_reset):
+    """SSD with ``B, C [.., G, N]`` (a group's heads share them, as Mamba-2's ``n_groups``):
+    chunked and step, outputs, final state and gradients, equal to the per-head call with each
+    group's ``B, C`` repeated for its heads (``repeat_interleave``)."""
+    gen = torch.Generator().manual_seed(groups * 10 + heads)
+    T, dt64 = 70, torch.float64
+
+    def rand(*shape):
+        return torch.randn(*shape, dtype=dt64, generator=gen)
+
+    x, dt = rand(2, T, heads, P), torch.rand(2, T, heads, dtype=dt64, generator=gen) * 0.5
+    A, D, state = (
+        -torch.rand(heads, dtype=dt64, generator=gen) - 0.1,
+        rand(heads),
+        rand(2, heads, P, N),
+    )
+    Bg, Cg = rand(2, T, groups, N).requires_grad_(), rand(2, T, groups, N).requires_grad_()
+    reset = (torch.rand(2, T, generator=gen) < 0.08) if with_reset else None
+    rep = heads // groups
+    Bh, Ch = (t.repeat_interleave(rep, dim=-2) for t in (Bg, Cg))
+    y_g, h_g = ssd_chunked(x, dt, A, Bg, Cg, D=D, state=state, reset=reset)
+    y_h, h_h = ssd_chunked(x, dt, A, Bh, Ch, D=D, state=state, reset=reset)
+    assert rel_rms(y_g, y_h) <= 1e-12 and rel_rms(h_g, h_h) <= 1e-12
+    grads_g = torch.autograd.grad(y_g.square().sum() + h_g.sum(), (Bg, Cg))
+    grads_h = torch.autograd.grad(y_h.square().sum() + h_h.sum(), (Bg, Cg))
+    for g, e in zip(grads_g, grads_h, strict=True):
+        assert rel_rms(g, e) <= 1e-12
+    y1, s1 = ssd_step(x[:, 0], dt[:, 0], A, Bg[:, 0], Cg[:, 0], state, D=D)
+    y2, s2 = ssd_step(x[:, 0], dt[:, 0], A, Bh[:, 0], Ch[:, 0], state, D=D)
+    assert rel_rms(y1, y2) <= 1e-12 and rel_rms(s1, s2) <= 1e-12
+
+
+def test_groups_must_divide_the_heads():
+    x, dt = torch.randn(1, 5, 4, P), torch.rand(1, 5, 4)
+    B_ = torch.randn(1, 5, 3, N)
+    with pytest.raises(ValueError, match="G dividing the heads H=4"):
+        ssd_chunked(x, dt, -torch.rand(4), B_, B_)
+    with pytest.raises(ValueError, match="G dividing the heads H=4"):
+        ssd_step(x[:, 0], dt[:, 0], -torch.rand(4), B_[:, 0], B_[:, 0], torch.zeros(1, 4, P, N))
+    with pytest.raises(ValueError, match="k: expected shape"):
+        ssd_chunked(x, dt, -torch.rand(4), torch.randn(1, 5, 2, N), torch.randn(1, 5, 1, N))

@@ -7,6 +7,9 @@ The shared core of Mamba-2 (SSD) and Mamba-3. Per batch row and head, with state
     y_t = h_t q_t
 
 A ``reset`` at ``t`` zeroes the state before step ``t`` is written (a new episode starts at t).
+``q`` and ``k`` come per head or per group of heads (``[.., G, N]`` with ``G`` dividing ``H``;
+heads ``g R .. g R + R - 1``, ``R = H / G``, read group ``g``): Mamba-2 shares ``B`` and ``C``
+across the heads of a group, and the chunked form then forms a group's ``q k^T`` once.
 
 The chunked form splits time into chunks of ``L`` steps (SSD, Dao & Gu 2024):
 
@@ -48,31 +51,55 @@ from recat_rl.ops.precision import compute_dtype
 
 
 def _check(q, k, v, log_a, state, time_axis: bool) -> tuple[int, ...]:
+    """Shapes; ``q``/``k`` may come per head (``G = H``) or per group of heads (``G`` dividing
+    ``H``, heads ``g R .. g R + R - 1`` reading group ``g``, as Mamba-2's ``n_groups``)."""
     lead = ("B", "T") if time_axis else ("B",)
-    check_shape("q", q, (None,) * (len(lead) + 2), (*lead, "H", "N"))
-    dims = tuple(q.shape[: len(lead) + 1])
-    H, N = q.shape[-2], q.shape[-1]
-    check_shape("k", k, (*dims, N), (*lead, "H", "N"))
-    check_shape("v", v, (*dims, None), (*lead, "H", "P"))
+    check_shape("v", v, (None,) * (len(lead) + 2), (*lead, "H", "P"))
+    dims = tuple(v.shape[: len(lead) + 1])
+    H, P = v.shape[-2], v.shape[-1]
+    check_shape("q", q, (*dims[:-1], None, None), (*lead, "G", "N"))
+    G, N = q.shape[-2], q.shape[-1]
+    if H % G:
+        raise ValueError(
+            f"q: expected a number of groups G dividing the heads H={H} of v, got G={G}"
+        )
+    check_shape("k", k, tuple(q.shape), (*lead, "G", "N"))
     check_shape("log_a", log_a, dims, (*lead, "H"))
     if state is not None:
-        check_shape("state", state, (dims[0], H, v.shape[-1], N), ("B", "H", "P", "N"))
+        check_shape("state", state, (dims[0], H, P, N), ("B", "H", "P", "N"))
     return dims
+
+
+def heads_of_groups(t: torch.Tensor, heads: int) -> torch.Tensor:
+    """``[.., G, N] -> [.., H, N]``: each group's entry repeated for its ``H / G`` heads (for a
+    kernel that takes ``q``/``k`` per head only).
+
+    Examples:
+        >>> heads_of_groups(torch.tensor([[1.0], [2.0]]), 4).flatten().tolist()
+        [1.0, 1.0, 2.0, 2.0]
+    """
+    groups = t.shape[-2]
+    return t if groups == heads else t.repeat_interleave(heads // groups, dim=-2)
 
 
 def decay_scan_step(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, log_a: torch.Tensor, state: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One step: ``q, k [B,H,N]``, ``v [B,H,P]``, ``log_a [B,H]``, ``state [B,H,P,N]``.
+    """One step: ``q, k [B,G,N]`` (``G`` dividing ``H``), ``v [B,H,P]``, ``log_a [B,H]``,
+    ``state [B,H,P,N]``.
 
     Returns ``y [B,H,P]`` in the dtype of ``v`` and the new state in float32 (float64 if an input
     or the state is float64).
     """
-    _check(q, k, v, log_a, state, time_axis=False)
+    Bsz, H = _check(q, k, v, log_a, state, time_axis=False)
     dt = compute_dtype(q, k, v, log_a, state)
+    G, N, P = q.shape[1], q.shape[-1], v.shape[-1]
     q, k, v_, log_a = (t.to(dt) for t in (q, k, v, log_a))
-    h = state.to(dt) * log_a.exp()[..., None, None] + v_.unsqueeze(-1) * k.unsqueeze(-2)
-    y = torch.linalg.vecdot(h, q.unsqueeze(-2))  # h q (einsum is ~5x slower at this size)
+    q, k = q.view(Bsz, G, 1, 1, N), k.view(Bsz, G, 1, 1, N)  # a group's heads share them
+    decay = log_a.exp().view(Bsz, G, H // G, 1, 1)
+    h = state.to(dt).view(Bsz, G, H // G, P, N) * decay + v_.view(Bsz, G, -1, P, 1) * k
+    y = torch.linalg.vecdot(h, q)  # h q (einsum is ~5x slower at this size)
+    h, y = h.view(Bsz, H, P, N), y.view(Bsz, H, P)
     return y.to(v.dtype), h
 
 
@@ -86,7 +113,8 @@ def decay_scan_chunked(
     reset: torch.Tensor | None = None,
     chunk_size: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Whole sequence: ``q, k [B,T,H,N]``, ``v [B,T,H,P]``, ``log_a [B,T,H]``, ``reset [B,T]``;
+    """Whole sequence: ``q, k [B,T,G,N]`` (``G`` dividing ``H``: per head or per group of
+    heads), ``v [B,T,H,P]``, ``log_a [B,T,H]``, ``reset [B,T]``;
     ``chunk_size`` steps per chunk (``None``: :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE`).
 
     Returns ``y [B,T,H,P]`` (dtype of ``v``) and the final state ``[B,H,P,N]`` (float32 or
@@ -113,13 +141,17 @@ def decay_scan_finite(
     chunk_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`decay_scan_chunked` on checked, finite inputs; ``y`` and the state in the compute
-    dtype (float32 or float64)."""
-    Bsz, T, H = q.shape[:3]
+    dtype (float32 or float64).
+
+    Works head-major (``[B, G, R, c, L, ...]``: ``G`` groups of ``q``/``k``, ``R = H / G`` heads
+    per group, ``c`` chunks of ``L`` steps), so every product is one batched matmul over
+    contiguous chunks, and a group's ``q k^T`` is formed once for all of its heads."""
+    Bsz, T, Gq = q.shape[:3]
+    H, N, P = v.shape[2], q.shape[-1], v.shape[-1]
+    R = H // Gq
     dt = compute_dtype(q, k, v, log_a, *(() if state is None else (state,)))
-    N, P = q.shape[-1], v.shape[-1]
     h = q.new_zeros(Bsz, H, P, N, dtype=dt) if state is None else state.to(dt)
     seg = segment_ids(reset, Bsz, T, q.device)
-
     L = min(chunk_size, T)
     pad = (-T) % L
     q, k, v, log_a = (t.to(dt) for t in (q, k, v, log_a))
@@ -128,34 +160,31 @@ def decay_scan_finite(
         log_a = F.pad(log_a, (0, 0, 0, pad))
         seg = torch.cat([seg, seg[:, -1:].expand(Bsz, pad)], dim=1)
     nc = (T + pad) // L
-    q, k, v = (t.reshape(Bsz, nc, L, H, -1) for t in (q, k, v))
-    G = log_a.reshape(Bsz, nc, L, H).cumsum(2)  # [B,c,L,H]
-    seg = seg.reshape(Bsz, nc, L)
-
+    q, k = (t.reshape(Bsz, nc, L, Gq, 1, N).permute(0, 3, 4, 1, 2, 5) for t in (q, k))
+    v = v.reshape(Bsz, nc, L, Gq, R, P).permute(0, 3, 4, 1, 2, 5)  # [B,G,R,c,L,P]
+    G = log_a.reshape(Bsz, nc, L, Gq, R).permute(0, 3, 4, 1, 2).cumsum(-1)  # [B,G,R,c,L]
+    seg = seg.reshape(Bsz, 1, 1, nc, L)
     # intra-chunk: decayed, causal, same-episode attention
     causal = torch.ones(L, L, dtype=torch.bool, device=q.device).tril()
-    same = ((seg.unsqueeze(-1) == seg.unsqueeze(-2)) & causal).unsqueeze(2)  # [B,c,1,i,j]
-    diff = G.transpose(2, 3).unsqueeze(-1) - G.transpose(2, 3).unsqueeze(-2)  # [B,c,H,i,j]
-    decay = diff.masked_fill(~same, float("-inf")).exp()
-    scores = torch.einsum("bcihn,bcjhn->bchij", q, k) * decay  # finite inputs: exact zeros
-    y = torch.einsum("bchij,bcjhp->bcihp", scores, v)
-
+    same = (seg.unsqueeze(-1) == seg.unsqueeze(-2)) & causal  # [B,1,1,c,i,j]
+    decay = (G.unsqueeze(-1) - G.unsqueeze(-2)).masked_fill(~same, float("-inf")).exp()
+    y = ((q @ k.transpose(-1, -2)) * decay) @ v  # finite inputs: exact zeros off the episode
     # each chunk's own contribution to the state at its last step
-    G_last = G[:, :, -1:]  # [B,c,1,H]
-    to_last = (seg == seg[:, :, -1:]).unsqueeze(-1)  # [B,c,L,1]
+    G_last = G[..., -1:]  # [B,G,R,c,1]
+    to_last = seg == seg[..., -1:]  # [B,1,1,c,L]
     w_last = (G_last - G).masked_fill(~to_last, float("-inf")).exp()
-    S = torch.einsum("bcjh,bcjhp,bcjhn->bchpn", w_last, v, k)
-
+    S = (v * w_last.unsqueeze(-1)).transpose(-1, -2) @ k  # [B,G,R,c,P,N]
     # pass states across chunks; seg_in: the episode of the state entering each chunk
-    seg_in = torch.cat([seg.new_zeros(Bsz, 1), seg[:, :-1, -1]], dim=1)  # [B,c]
-    keep_in = (seg == seg_in.unsqueeze(-1)).unsqueeze(-1)  # [B,c,L,1] the entering state counts
-    carry = G_last.squeeze(2).masked_fill(~keep_in[:, :, -1], float("-inf")).exp()  # [B,c,H]
+    seg_in = torch.cat([seg.new_zeros(Bsz, 1, 1, 1), seg[..., :-1, -1]], dim=-1)  # [B,1,1,c]
+    keep_in = seg == seg_in.unsqueeze(-1)  # [B,1,1,c,L]: the entering state counts
+    carry = G_last.squeeze(-1).masked_fill(~keep_in[..., -1], float("-inf")).exp()  # [B,G,R,c]
+    h = h.view(Bsz, Gq, R, P, N)
     h_in = []
     for c in range(nc):
         h_in.append(h)
-        h = carry[:, c, :, None, None] * h + S[:, c]
-    h_in = torch.stack(h_in, 1)  # [B,c,H,P,N]
-    w_in = G.masked_fill(~keep_in, float("-inf")).exp()  # [B,c,L,H]
-    y = y + torch.einsum("bcihn,bchpn->bcihp", q, h_in) * w_in.unsqueeze(-1)
-
-    return y.reshape(Bsz, nc * L, H, P)[:, :T], h
+        h = carry[..., c, None, None] * h + S[..., c, :, :]
+    h_in = torch.stack(h_in, 3)  # [B,G,R,c,P,N]
+    w_in = G.masked_fill(~keep_in, float("-inf")).exp()  # [B,G,R,c,L]
+    y = y + (q @ h_in.transpose(-1, -2)) * w_in.unsqueeze(-1)
+    y = y.permute(0, 3, 4, 1, 2, 5).reshape(Bsz, nc * L, H, P)[:, :T]
+    return y, h.reshape(Bsz, H, P, N)

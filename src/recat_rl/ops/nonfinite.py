@@ -18,7 +18,7 @@ non-finite ``q`` only spoils its own step): the chunked form never hides a non-f
 A ``-inf`` log decay counts as non-finite.
 
 :class:`FiniteInputs` does the three for a kernel; when every input and state is finite
-(:func:`all_finite`: one float64 sum per tensor and one host read per call, a device sync on
+(:func:`all_finite`: one ``aminmax`` per tensor and one host read per call, a device sync on
 GPU; not under ``torch.compile`` or ``torch.func`` transforms, where a data-dependent branch
 would break the graph or fail) it passes them through untouched and adds nothing to the
 autograd graph.
@@ -60,18 +60,18 @@ def bad_state(*states: torch.Tensor) -> torch.Tensor:
 
 
 def all_finite(*tensors: torch.Tensor) -> bool:
-    """Every entry of every tensor is finite: one float64 sum per tensor and one host read.
+    """Every entry of every tensor is finite: one ``aminmax`` per tensor and one host read.
 
-    A sum is finite only if every entry is (a NaN or an infinity makes it non-finite); a sum of
-    finite entries that overflows float64 would only send the caller down its exact, slower path.
-    Cheaper than an elementwise ``isfinite`` (no boolean temporaries).
+    A tensor's smallest and largest entries are both finite only if every entry is (a NaN makes
+    both NaN, an infinity one of them). About 20x cheaper on a CPU than a float64 sum, which
+    converts the tensor first, and than an elementwise ``isfinite`` (a boolean temporary).
 
     Examples:
         >>> all_finite(torch.ones(3), torch.zeros(2, 2)), all_finite(torch.tensor([1.0, float("nan")]))
         (True, False)
     """
-    sums = torch.stack([t.detach().sum(dtype=torch.float64) for t in tensors])
-    return bool(sums.isfinite().all())
+    ends = [torch.stack(torch.aminmax(t.detach())).double() for t in tensors if t.numel()]
+    return not ends or bool(torch.cat(ends).isfinite().all())
 
 
 def _under_functorch(t: torch.Tensor) -> bool:

@@ -6,7 +6,9 @@ Per batch row and head, with scalar decay ``A < 0`` and step size ``dt > 0``::
     y_t = h_t C_t + D x_t
 
 This is the scalar-decay recurrence of :mod:`recat_rl.ops.decay_scan` with ``q = C``,
-``k = B``, ``v = dt x`` and ``log a = dt A``. ``backend=`` picks the kernel
+``k = B``, ``v = dt x`` and ``log a = dt A``. ``B`` and ``C`` come per head (``[.., H, N]``) or
+per group of heads (``[.., G, N]``, ``G`` dividing ``H``: Mamba-2's ``n_groups``, head ``h``
+reading group ``h // (H / G)``), which the torch kernel does not repeat. ``backend=`` picks the kernel
 (:mod:`recat_rl.ops.backends`: ``"torch"``, ``"mamba_ssm"``, ``"fla"``; default: automatic).
 The state is float32 (float64 for float64 input), ``y`` in the dtype of ``x``.
 
@@ -60,7 +62,8 @@ def ssd_chunked(
     chunk_size: int | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``x [B,T,H,P]``, ``dt [B,T,H]``, ``A [H]``, ``B, C [B,T,H,N]``, ``D [H]``, ``state [B,H,P,N]``;
+    """``x [B,T,H,P]``, ``dt [B,T,H]``, ``A [H]``, ``B, C [B,T,G,N]`` (``G`` dividing ``H``),
+    ``D [H]``, ``state [B,H,P,N]``;
     ``chunk_size=None``: the kernel's own (the torch kernel's
     :data:`~recat_rl.ops._checks.TORCH_CHUNK_SIZE`, the fast backend's default)."""
     _check_ssd(x, dt, A, D, time_axis=True)
@@ -85,7 +88,8 @@ def ssd_step(
     D: torch.Tensor | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One step: ``x [B,H,P]``, ``dt [B,H]``, ``B, C [B,H,N]``, ``state [B,H,P,N]``."""
+    """One step: ``x [B,H,P]``, ``dt [B,H]``, ``B, C [B,G,N]`` (``G`` dividing ``H``),
+    ``state [B,H,P,N]``."""
     _check_ssd(x, dt, A, D, time_axis=False)
     fast = fast_kernel("mamba2", "step", backend, x)
     if fast is not None:

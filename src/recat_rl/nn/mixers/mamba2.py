@@ -110,13 +110,12 @@ class Mamba2(Mixer):
         return torch.split(zxbcdt, [d, d + 2 * gn, self.n_heads], dim=-1)
 
     def _heads(self, xbc: torch.Tensor):
-        """``[.., d_inner + 2GN] -> x [.., H, P], B, C [.., H, N]`` (groups shared by heads)."""
+        """``[.., d_inner + 2GN] -> x [.., H, P], B, C [.., G, N]`` (a group's heads share its
+        ``B`` and ``C``; the kernels take them per group)."""
         d, gn = self.d_inner, self.n_groups * self.d_state
         x, B, C = torch.split(xbc, [d, gn, gn], dim=-1)
         lead = x.shape[:-1]
-        rep = self.n_heads // self.n_groups
-        B = B.reshape(*lead, self.n_groups, self.d_state).repeat_interleave(rep, dim=-2)
-        C = C.reshape(*lead, self.n_groups, self.d_state).repeat_interleave(rep, dim=-2)
+        B, C = (t.reshape(*lead, self.n_groups, self.d_state) for t in (B, C))
         return x.reshape(*lead, self.n_heads, self.head_dim), B, C
 
     def _out(self, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

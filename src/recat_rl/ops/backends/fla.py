@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 
 from recat_rl.ops.backends.varlen import Varlen
+from recat_rl.ops.decay_scan import heads_of_groups
 from recat_rl.ops.nonfinite import FiniteInputs
 
 
@@ -45,6 +46,7 @@ def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size
     """:func:`recat_rl.ops.ssd.ssd_chunked` on ``chunk_simple_gla`` (q=C, k=B, v=dt x, g=dt A)."""
     from fla.ops.simple_gla import chunk_simple_gla
 
+    B, C = heads_of_groups(B, x.shape[2]), heads_of_groups(C, x.shape[2])
     fin = FiniteInputs((x, dt, B, C), None if state is None else (state,), reset)
     x_, dt_, B_, C_ = fin.inputs
     Bsz, _, H, P = x.shape
@@ -62,6 +64,7 @@ def mamba2_step(x, dt, A, B, C, state, *, D=None):
     """:func:`recat_rl.ops.ssd.ssd_step` on ``fused_recurrent_simple_gla`` (one step)."""
     from fla.ops.simple_gla import fused_recurrent_simple_gla
 
+    B, C = heads_of_groups(B, x.shape[1]), heads_of_groups(C, x.shape[1])
     g = (dt.float() * A.float())[:, None]
     o, ht = fused_recurrent_simple_gla(
         C[:, None], B[:, None], (x * dt[..., None])[:, None], g=g, scale=1.0,

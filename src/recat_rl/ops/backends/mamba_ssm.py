@@ -22,6 +22,7 @@ import torch
 
 from recat_rl.ops._checks import segment_ids
 from recat_rl.ops.backends.varlen import Varlen
+from recat_rl.ops.decay_scan import heads_of_groups
 from recat_rl.ops.mamba3 import Mamba3State
 from recat_rl.ops.nonfinite import FiniteInputs, zero_bad
 
@@ -33,6 +34,7 @@ def mamba2_chunked(x, dt, A, B, C, *, D=None, state=None, reset=None, chunk_size
     """:func:`recat_rl.ops.ssd.ssd_chunked` on ``mamba_chunk_scan_combined``."""
     from mamba_ssm.ops.triton.ssd_combined import mamba_chunk_scan_combined
 
+    B, C = heads_of_groups(B, x.shape[2]), heads_of_groups(C, x.shape[2])
     fin = FiniteInputs((x, dt, B, C), None if state is None else (state,), reset)
     x_, dt_, B_, C_ = fin.inputs
     kw = {}
@@ -57,6 +59,7 @@ def mamba2_step(x, dt, A, B, C, state, *, D=None):
     from mamba_ssm.ops.triton.selective_state_update import selective_state_update
 
     H, P, N = state.shape[1:]
+    B, C = heads_of_groups(B, H), heads_of_groups(C, H)
     new = state.float().clone()
     y = selective_state_update(
         new, x, dt[..., None].expand(-1, H, P), A.float()[:, None, None].expand(H, P, N), B, C,
