@@ -4,9 +4,11 @@ A kernel change is measured against the code before it, not against an older res
 this kind of machine the speed moves by tens of percent between runs (and differently for
 GEMM-bound and memory-bound work), so two runs' ratios are not comparable. Each round starts one
 subprocess per tree (``--tree LABEL=SRC`` and this checkout as ``after``, the order alternating
-between rounds), and each measures every case ``--calls`` times; a case's time is the median
-over rounds of its per-round medians. The cases, every rule and TorchRL's ``GRUModule`` as the
-peer:
+between rounds), case and module, and each measures its module ``--calls`` times; a time is the
+median over rounds of the per-round medians. One module per process: in a shared process a
+module's time depended on what the one before it had allocated (TorchRL's GRUModule, the same
+code in both trees, ran 12% slower after the other tree's cells). The cases, every rule and
+TorchRL's ``GRUModule`` as the peer:
 
 - ``ppo_minibatch``: the memory cell as ``make_memory_cell(rule, 128)`` builds it (the PPO
   benchmark's cells), recurrent mode over ``[4, 128]``, forward + backward, one thread;
@@ -39,63 +41,59 @@ CASES = {"ppo_minibatch": (128, 4, 128, 1, True), "batch16_T1024": (256, 16, 102
 FIELDS = ("width", "batch", "T", "threads", "backward")
 """case -> (width, batch, T, threads, backward)"""
 KEYS = dict(in_key="x", out_key="y")
+WARMUP = 3
 
 
-def _cells(width: int, matched: bool) -> dict:
+def _cell(name: str, width: int, matched: bool):
     from recat_rl.modules import make_memory_cell
     from recat_rl.nn import count_parameters, mixer_class
 
     gru = make_memory_cell("gru", width, **KEYS)
-    cells = {"GRUModule": gru}
-    for rule in RULES:
-        options = mixer_class(rule).example_options_at(width) if matched else {}
-        budget = dict(param_budget=count_parameters(gru)) if matched else {}
-        cells[rule] = make_memory_cell(rule, width, **budget, **options, **KEYS)
-        cells[rule].next_state = False  # no ("next", state) grid: what a loss reads
-    return cells
+    if name == "GRUModule":
+        return gru
+    options = mixer_class(name).example_options_at(width) if matched else {}
+    budget = dict(param_budget=count_parameters(gru)) if matched else {}
+    cell = make_memory_cell(name, width, **budget, **options, **KEYS)
+    cell.next_state = False  # no ("next", state) grid: what a loss reads
+    return cell
 
 
-def _worker(calls: int) -> dict:
+def _worker(case: str, name: str, calls: int) -> float:
+    """The median of ``calls`` timed calls (ms) of module ``name`` on ``case``, after
+    ``WARMUP`` calls (a fresh process's first calls of the large case ran up to 2x slower)."""
     import torch
     from tensordict import TensorDict
     from torchrl.modules import set_recurrent_mode
 
-    out = {}
-    for case, (width, batch, T, threads, backward) in CASES.items():
-        torch.set_num_threads(threads)
-        torch.manual_seed(0)
-        cells = _cells(width, matched=case == "batch16_T1024")
-        x = torch.randn(batch, T, width, requires_grad=backward)
-        is_init = torch.zeros(batch, T, 1, dtype=torch.bool)
-        is_init[:, 0] = True
-        seq = TensorDict({"x": x, "is_init": is_init}, [batch, T])
-
-        def call(cell, seq=seq, backward=backward):
-            with set_recurrent_mode(True), torch.set_grad_enabled(backward):
-                y = cell(seq.copy())["y"]
-                if backward:
-                    y.square().sum().backward()
-
-        times = {name: [] for name in cells}
-        for _ in range(calls + 1):  # the first call of each cell warms it up
-            for name, cell in cells.items():
-                start = time.perf_counter()
-                call(cell)
-                times[name].append(1000 * (time.perf_counter() - start))
-        out[case] = {name: statistics.median(t[1:]) for name, t in times.items()}
-    return out
+    width, batch, T, threads, backward = CASES[case]
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    cell = _cell(name, width, matched=case == "batch16_T1024")
+    x = torch.randn(batch, T, width, requires_grad=backward)
+    is_init = torch.zeros(batch, T, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    seq = TensorDict({"x": x, "is_init": is_init}, [batch, T])
+    times = []
+    for _ in range(WARMUP + calls):
+        start = time.perf_counter()
+        with set_recurrent_mode(True), torch.set_grad_enabled(backward):
+            y = cell(seq.copy())["y"]
+            if backward:
+                y.square().sum().backward()
+        times.append(1000 * (time.perf_counter() - start))
+    return statistics.median(times[WARMUP:])
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--tree", action="append", default=[], help="LABEL=SRC: another checkout's src")
-    p.add_argument("--rounds", type=int, default=5)
-    p.add_argument("--calls", type=int, default=5, help="calls per case and round")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--calls", type=int, default=7, help="calls per case and round")
     p.add_argument("--name", default="scan_trees", help="results file stem")
-    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--worker", nargs=2, metavar=("CASE", "MODULE"), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
-        print(json.dumps(_worker(args.calls)))
+        print(json.dumps(_worker(*args.worker, args.calls)))
         return
     here = Path(__file__).resolve().parent
     trees = [tuple(t.split("=", 1)) for t in args.tree] + [("after", str(here.parent / "src"))]
@@ -103,15 +101,23 @@ def main() -> None:
         if not (Path(src) / "recat_rl").is_dir():
             raise SystemExit(f"--tree {label}={src}: expected a src folder holding recat_rl")
     start = time.perf_counter()
+    modules = ("GRUModule", *RULES)
     rounds: dict[str, list[dict]] = {label: [] for label, _ in trees}
     for r in range(args.rounds):
         for label, src in trees if r % 2 == 0 else trees[::-1]:
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, str(here)])}
-            cmd = [sys.executable, __file__, "--worker", "--calls", str(args.calls)]
-            done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-            if done.returncode:
-                raise SystemExit(f"tree {label}: worker failed\n{done.stderr[-2000:]}")
-            rounds[label].append(json.loads(done.stdout.strip().splitlines()[-1]))
+            times: dict[str, dict[str, float]] = {case: {} for case in CASES}
+            for case in CASES:
+                for name in modules:
+                    cmd = [sys.executable, __file__, "--worker", case, name]
+                    cmd += ["--calls", str(args.calls)]
+                    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+                    if done.returncode:
+                        raise SystemExit(
+                            f"tree {label}, {case}, {name}: worker failed\n{done.stderr[-2000:]}"
+                        )
+                    times[case][name] = json.loads(done.stdout.strip().splitlines()[-1])
+            rounds[label].append(times)
             print(f"round {r + 1}/{args.rounds} {label} done", flush=True)
     summary = {
         label: {
