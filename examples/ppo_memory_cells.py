@@ -310,8 +310,15 @@ def train(
     rollout_values = config.values == "rollout"
     # "rollout": the collector's policy also writes the value (the critic's head on the features)
     policy = TensorDictSequential(actor, critic.module[-1]) if rollout_values else actor
+    # return_same_td: the collector's own buffer, not a clone of it per batch (a recat cell's
+    # state grids make that clone 15% of collection); the loop reads a shallow copy of it
+    # (new keys go there) and is done with it before the next batch overwrites it
     collector = Collector(
-        env, policy, frames_per_batch=config.num_envs * config.steps_per_batch, total_frames=frames
+        env,
+        policy,
+        frames_per_batch=config.num_envs * config.steps_per_batch,
+        total_frames=frames,
+        return_same_td=True,
     )
     # shifted=True: values of t and t+1 in one recurrent pass over the root observations
     advantage = GAE(
@@ -329,6 +336,7 @@ def train(
     start = time.perf_counter()
     for i, batch in enumerate(collector):  # batch: [num_envs, steps_per_batch]
         t0 = time.perf_counter()
+        batch = batch.copy()  # new keys go to the copy: the collector's buffer keeps its own
         returns.add(batch, seen)
         seen += batch.numel()
         with without_next_state(body), set_recurrent_mode(True):
