@@ -126,51 +126,56 @@ def test_rollout_values_give_torchrls_recurrent_gae(cell):
 @pytest.mark.parametrize("cell", ["gru", "mamba2"])
 def test_heads_loss_on_the_body_run_once_equals_clippposs_over_both_networks(cell):
     """``heads_loss``: the shared body run once on a minibatch, then ClipPPOLoss over the two
-    heads, gives TorchRL's ClipPPOLoss(actor, critic) (the body inside each) loss and gradients."""
+    heads, gives TorchRL's ClipPPOLoss(actor, critic) (the body inside each) loss and gradients;
+    so do ``Minibatches``' minibatches (the stored states only at piece starts, in reused
+    buffers) against ``batch[rows]``, call after call."""
     from torchrl.collectors import Collector
     from torchrl.modules import set_recurrent_mode
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
-    from ppo_memory_cells import PPOConfig, build_agent, heads_loss, make_env, without_next_states
+    from ppo_memory_cells import Minibatches, PPOConfig, build_agent, heads_loss, make_env
     from recat_rl.modules.recurrent import without_next_state
 
     torch.manual_seed(0)
     config = PPOConfig(num_envs=4)
     actor, critic, cell_ = build_agent(cell, torch.Size([3]), 2, config)  # cue recall: 3 -> 2
     env = make_env("cue_recall", cell_, 4, seed=0)
-    collector = Collector(env, actor, frames_per_batch=4 * 30, total_frames=4 * 30)
-    batch = next(iter(collector))
+    collector = Collector(env, actor, frames_per_batch=4 * 30, total_frames=2 * 4 * 30)
+    batch = list(collector)[-1]  # the second batch: rows start mid-episode, from stored states
     collector.shutdown()
     assert batch["is_init"][:, 1:].any()  # episodes start inside the rows
+    state_keys = list(cell_.make_tensordict_primer().primers.keys(True, True))
+    assert all(batch[k][:, 0].abs().sum() > 0 for k in state_keys)
+    inner = batch["is_init"][:, 1:].squeeze(-1)
+    for k in state_keys:  # pieces that start from a stored state, as a replay sample may hold
+        batch[k][:, 1:][inner] = torch.randn_like(batch[k][:, 1:][inner])
     full = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=config.entropy_coeff)
     body, heads = heads_loss(actor, critic, config)
     params = list(dict.fromkeys([*full.parameters(), *body.parameters(), *heads.parameters()]))
     assert {id(p) for p in full.parameters()} == {id(p) for p in params}
 
-    def loss_and_grads(run, data=batch):
+    def loss_and_grads(run, data):
         for p in params:
             p.grad = None
         with without_next_state(body), set_recurrent_mode(True):
-            out = run(data[:2])
+            out = run(data)
             total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
             total.backward()
         return total.detach(), [p.grad.clone() for p in params]
 
     with without_next_state(body), set_recurrent_mode(True), torch.no_grad():
         GAE(gamma=0.99, lmbda=0.95, value_network=critic, shifted=True)(batch)
-    expected, expected_grads = loss_and_grads(full)
-    got, grads = loss_and_grads(lambda td: heads(body(td)))
-    trimmed = without_next_states(batch, cell_)  # what train() minibatches
-    state_keys = list(cell_.make_tensordict_primer().primers.keys(True, True))
-    assert all(k in batch["next"].keys(True) for k in state_keys)
-    assert not any(k in trimmed["next"].keys(True) for k in state_keys)
-    assert all(k in trimmed.keys(True) for k in state_keys)  # the stored states stay
-    for got, grads in (
-        loss_and_grads(lambda td: heads(body(td))),
-        loss_and_grads(lambda td: heads(body(td)), trimmed),
-    ):
-        torch.testing.assert_close(got, expected)
-        for g, e in zip(grads, expected_grads, strict=True):
-            torch.testing.assert_close(g, e, atol=1e-6, rtol=1e-5)
-    assert all(g.abs().sum() > 0 for g in expected_grads)  # the body's parameters learn too
+    minibatches = Minibatches(batch, cell_)  # what train() minibatches
+    for rows in (torch.tensor([2, 0]), torch.tensor([1, 3]), torch.tensor([0, 1])):
+        expected, expected_grads = loss_and_grads(full, batch[rows])
+        assert all(g.abs().sum() > 0 for g in expected_grads)  # the body's parameters learn too
+        minibatch = minibatches(rows)
+        assert not any(k in minibatch["next"].keys(True) for k in state_keys)
+        for got, grads in (
+            loss_and_grads(lambda td: heads(body(td)), batch[rows]),
+            loss_and_grads(lambda td: heads(body(td)), minibatch),
+        ):
+            torch.testing.assert_close(got, expected)
+            for g, e in zip(grads, expected_grads, strict=True):
+                torch.testing.assert_close(g, e, atol=1e-6, rtol=1e-5)
