@@ -22,8 +22,7 @@ TorchRL pieces used: ``SerialEnv`` / ``GymWrapper`` + ``InitTracker`` + the cell
 ``Collector``, ``ProbabilisticActor``, ``ValueOperator``, ``GAE`` and ``ClipPPOLoss``. The
 memory is shared by actor and critic; the loss runs in TorchRL's recurrent mode, so each cell
 replays whole ``[envs, time]`` rows with one scan (without the ``("next", state)`` grids, which
-no part of PPO reads), once per minibatch for both heads (:func:`heads_loss`); a minibatch
-carries the stored states only where its pieces start (:class:`Minibatches`).
+no part of PPO reads), once per minibatch for both heads (:func:`heads_loss`).
 """
 
 from __future__ import annotations
@@ -248,40 +247,17 @@ class EpisodeReturns:
         return sum(r for _, r in self.finished[-n:]) / n
 
 
-class Minibatches:
-    """``batch[rows]`` for the update, without copying the stored state grids.
+def without_next_states(batch, cell):
+    """``batch`` without the collector's ``("next", state)`` entries of ``cell``'s primer.
 
-    Recurrent mode reads a stored state only where a piece starts: a row's first step and each
-    inner ``is_init`` (TorchRL's ``GRUModule`` and a recat cell alike), never the
-    ``("next", state)`` entries. So the minibatch leaves those out and gets, per state key, one
-    buffer that every minibatch of the batch reuses, with the stored entries at its piece starts
-    written in (the other entries are whatever earlier minibatches left: never read). Copying the
-    ``[rows, T]`` grids instead meant a fresh tensor per minibatch, and a recat cell keeps 20-40x
-    GRUModule's 128 floats per step: about 4 of Gated DeltaNet-2's 30-45 ms per minibatch. The
-    buffers are overwritten by the next call: finish one minibatch's backward before asking for
-    the next.
-    """
-
-    def __init__(self, batch, cell) -> None:
-        primer = getattr(cell, "make_tensordict_primer", None)
-        keys = list(primer().primers.keys(True, True)) if primer else []  # no memory, no state
-        self.grids = {k: batch.get(k) for k in keys}
-        self.rest = batch.exclude(
-            *keys, *(("next", *((k,) if isinstance(k, str) else k)) for k in keys)
-        )
-        is_init = batch.get(getattr(cell, "is_init_key", "is_init")).reshape(batch.shape)
-        self.starts = torch.cat([torch.ones_like(is_init[:, :1]), is_init[:, 1:]], dim=1)
-        self.buffers = {k: torch.zeros_like(g) for k, g in self.grids.items()}
-
-    def __call__(self, rows: torch.Tensor):
-        """The minibatch of whole rows ``rows`` (time intact)."""
-        minibatch = self.rest[rows]
-        r, t = self.starts[rows].nonzero(as_tuple=True)
-        for key, grid in self.grids.items():
-            buffer = self.buffers[key][: len(rows)]
-            buffer[r, t] = grid[rows[r], t]
-            minibatch.set(key, buffer)
-        return minibatch
+    The update reads the stored state at each row's start and at its inner episode starts,
+    never the next states (recurrent mode, ``without_next_state``), but every minibatch's
+    ``batch[rows]`` would copy them: a recat cell's state is 16-40x GRUModule's 128 floats per
+    step, so dropping them once per batch removes most of what minibatching copies."""
+    if not hasattr(cell, "make_tensordict_primer"):  # no memory, no state
+        return batch
+    keys = cell.make_tensordict_primer().primers.keys(True, True)
+    return batch.exclude(*(("next", *((k,) if isinstance(k, str) else k)) for k in keys))
 
 
 def next_values_from_rollout(batch, critic, value_key: str = "state_value") -> None:
@@ -369,10 +345,10 @@ def train(
                     next_values_from_rollout(batch, critic)
                 advantage(batch)
             gae_s += time.perf_counter() - t0
-            minibatches = Minibatches(batch, memory)
+            batch = without_next_states(batch, memory)
             for _ in range(config.epochs):
                 for rows in torch.randperm(config.num_envs).chunk(config.minibatches):
-                    minibatch = body(minibatches(rows))  # whole rows: time stays intact
+                    minibatch = body(batch[rows])  # whole rows: time stays intact
                     loss = loss_fn(minibatch)
                     total = loss["loss_objective"] + loss["loss_critic"] + loss["loss_entropy"]
                     optim.zero_grad()

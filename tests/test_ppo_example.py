@@ -126,15 +126,15 @@ def test_rollout_values_give_torchrls_recurrent_gae(cell):
 @pytest.mark.parametrize("cell", ["gru", "mamba2"])
 def test_heads_loss_on_the_body_run_once_equals_clippposs_over_both_networks(cell):
     """``heads_loss``: the shared body run once on a minibatch, then ClipPPOLoss over the two
-    heads, gives TorchRL's ClipPPOLoss(actor, critic) (the body inside each) loss and gradients;
-    so do ``Minibatches``' minibatches (the stored states only at piece starts, in reused
-    buffers) against ``batch[rows]``, call after call."""
+    heads, gives TorchRL's ClipPPOLoss(actor, critic) (the body inside each) loss and gradients,
+    also on the batch without its ``("next", state)`` entries (what ``train`` minibatches), on a
+    batch whose pieces start from stored states (row starts mid-episode, inner starts set)."""
     from torchrl.collectors import Collector
     from torchrl.modules import set_recurrent_mode
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
-    from ppo_memory_cells import Minibatches, PPOConfig, build_agent, heads_loss, make_env
+    from ppo_memory_cells import PPOConfig, build_agent, heads_loss, make_env, without_next_states
     from recat_rl.modules.recurrent import without_next_state
 
     torch.manual_seed(0)
@@ -166,15 +166,16 @@ def test_heads_loss_on_the_body_run_once_equals_clippposs_over_both_networks(cel
 
     with without_next_state(body), set_recurrent_mode(True), torch.no_grad():
         GAE(gamma=0.99, lmbda=0.95, value_network=critic, shifted=True)(batch)
-    minibatches = Minibatches(batch, cell_)  # what train() minibatches
-    for rows in (torch.tensor([2, 0]), torch.tensor([1, 3]), torch.tensor([0, 1])):
+    trimmed = without_next_states(batch, cell_)  # what train() minibatches
+    assert all(k in batch["next"].keys(True) for k in state_keys)
+    assert not any(k in trimmed["next"].keys(True) for k in state_keys)
+    assert all(k in trimmed.keys(True) for k in state_keys)  # the stored states stay
+    for rows in (torch.tensor([2, 0]), torch.tensor([1, 3])):
         expected, expected_grads = loss_and_grads(full, batch[rows])
         assert all(g.abs().sum() > 0 for g in expected_grads)  # the body's parameters learn too
-        minibatch = minibatches(rows)
-        assert not any(k in minibatch["next"].keys(True) for k in state_keys)
         for got, grads in (
             loss_and_grads(lambda td: heads(body(td)), batch[rows]),
-            loss_and_grads(lambda td: heads(body(td)), minibatch),
+            loss_and_grads(lambda td: heads(body(td)), trimmed[rows]),
         ):
             torch.testing.assert_close(got, expected)
             for g, e in zip(grads, expected_grads, strict=True):
