@@ -311,8 +311,8 @@ def train(
     # "rollout": the collector's policy also writes the value (the critic's head on the features)
     policy = TensorDictSequential(actor, critic.module[-1]) if rollout_values else actor
     # return_same_td: the collector's own buffer, not a clone of it per batch (a recat cell's
-    # state grids make that clone 15% of collection); the loop reads a shallow copy of it
-    # (new keys go there) and is done with it before the next batch overwrites it
+    # state grids make that clone a visible share of collection); the loop reads a shallow copy
+    # of it (new keys go there) and is done with it before the next batch overwrites it
     collector = Collector(
         env,
         policy,
