@@ -64,7 +64,7 @@ from recat_rl.ops.gated_delta_rule import (
     solve_unit_lower,
     to_chunks,
 )
-from recat_rl.ops.nonfinite import FiniteInputs
+from recat_rl.ops.nonfinite import FiniteInputs, can_branch_on_data
 from recat_rl.ops.precision import compute_dtype
 
 SUB_BLOCK = 8  # rows per block of decayed_scores' blocked form
@@ -101,14 +101,16 @@ def decayed_scores(
     ``[..., C, C]``.
 
     If ``|G| <= FACTORED_RANGE`` everywhere (``G`` is cumulative from the chunk start), the
-    scores are one matmul of ``x e^G`` and ``k e^-G``. Otherwise rows are taken in blocks of
+    scores are one matmul of ``x e^G`` and ``k e^-G``. Otherwise, and where the kernel cannot
+    read ``G`` to choose (under ``torch.compile`` or ``torch.func``:
+    :func:`~recat_rl.ops.nonfinite.can_branch_on_data`), rows are taken in blocks of
     ``block`` steps: inside a diagonal block the decays are formed pairwise (``[block, block,
     K]``, exponents masked to ``j <= t``) and contracted with every ``x`` in one matmul; below it,
     with ``r`` the last step before the row block, ``G_t - G_j = (G_t - G_r) + (G_r - G_j)``
     with both parts ``<= 0``, one matmul of decayed rows and columns.
     """
     X = torch.stack(xs)  # [S, ..., C, K]
-    if bool(G.abs().amax() <= FACTORED_RANGE):
+    if can_branch_on_data(G) and bool(G.abs().amax() <= FACTORED_RANGE):
         scores = (X * G.exp()) @ (k * torch.exp(-G)).transpose(-1, -2)
         return torch.where(pair, scores, scores.new_zeros(())).unbind(0)
     C = X.shape[-2]

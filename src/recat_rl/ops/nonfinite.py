@@ -74,9 +74,20 @@ def all_finite(*tensors: torch.Tensor) -> bool:
     return not ends or bool(torch.cat(ends).isfinite().all())
 
 
-def _under_functorch(t: torch.Tensor) -> bool:
-    """``t`` is a ``torch.func`` (``vmap``, ``grad``) wrapped tensor: no data-dependent branch."""
-    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+def can_branch_on_data(*tensors: torch.Tensor) -> bool:
+    """A kernel may read these tensors' values on the host to pick a path: not under
+    ``torch.compile`` (a graph break) and none of them a ``torch.func`` (``vmap``, ``grad``)
+    wrapped tensor (a data-dependent branch fails there).
+
+    Examples:
+        >>> can_branch_on_data(torch.ones(2))
+        True
+        >>> torch.func.vmap(lambda t: torch.tensor(can_branch_on_data(t)))(torch.ones(2, 3)).tolist()
+        [False, False]
+    """
+    if torch.compiler.is_compiling():
+        return False
+    return not any(torch._C._functorch.is_functorch_wrapped_tensor(t) for t in tensors)
 
 
 def _leading(mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -141,8 +152,7 @@ class FiniteInputs:
     ) -> None:
         self.reset, self._given, self._bad = reset, tuple(inputs), None
         every = (*inputs, *(states or ()))
-        traced = torch.compiler.is_compiling() or any(_under_functorch(t) for t in every)
-        self.clean = not traced and all_finite(*every)
+        self.clean = can_branch_on_data(*every) and all_finite(*every)
         if self.clean:  # the common case: no masking ops on the autograd graph
             self.inputs, self.states = tuple(inputs), None if states is None else tuple(states)
             return
