@@ -63,7 +63,7 @@ def all_finite(*tensors: torch.Tensor) -> bool:
     """Every entry of every tensor is finite: one ``aminmax`` per tensor and one host read.
 
     A tensor's smallest and largest entries are both finite only if every entry is (a NaN makes
-    both NaN, an infinity one of them). About 20x cheaper on a CPU than a float64 sum, which
+    both NaN, an infinity one of them). Much cheaper on a CPU than a float64 sum, which
     converts the tensor first, and than an elementwise ``isfinite`` (a boolean temporary).
 
     Examples:
