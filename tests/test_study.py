@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from recat_rl.cli import main
-from recat_rl.demo import DEMO
-from recat_rl.envs.count import SHORT_INSTRUCTION
+from recat_rl.demo import COUNT_INSTRUCTION, DEMO
+from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
 from recat_rl.study import (
     ABLATION_PROFILES,
     EVAL_SEED,
@@ -91,6 +91,15 @@ def test_the_demos_jitter_one_nominal_scene_and_the_seeds_are_recorded(study):
 @pytest.mark.parametrize("cfg", [DEMO, PROFILES["quick"]], ids=["demo", "quick"])
 def test_the_cpu_studies_evaluate_20_rollouts_from_random_scenes(cfg):
     assert cfg.episodes >= 20 and cfg.layout_seed is not None and cfg.layout_jitter > 0
+
+
+def test_the_demo_counts_three_scoops_and_the_quick_table_two():
+    """Three scoops in the demo: a memoryless guess at the decision then succeeds at most 4/27
+    of the time (two scoops: 1/4, above the demo's 20% target for the memoryless policy)."""
+    assert DEMO.env_options("count")["instruction"] == COUNT_INSTRUCTION
+    assert "three scoops" in COUNT_INSTRUCTION and "flower" not in COUNT_INSTRUCTION
+    assert CountEnv(COUNT_INSTRUCTION, render_images=False).count_target == 3
+    cfg = PROFILES["quick"]
     assert cfg.env_options("count")["instruction"] == SHORT_INSTRUCTION
     timer = cfg.env_options("timer")["instruction"]
     assert timer == TIMER_INSTRUCTION and "eight seconds" in timer and "off the stove" in timer
@@ -144,8 +153,9 @@ def test_a_study_without_checkpoints_fails_before_any_work(tmp_path, capsys):
 
 
 def test_the_quick_ablations_are_the_demos_recipe_with_every_ablation():
-    """The demo's recipe, at the quick table's (and the paper's) k = 4 actions per chunk; the
-    demo executes whole chunks (k = 16, chosen on count's validation starts)."""
+    """The demo's recipe, at the quick table's (and the paper's) k = 4 actions per chunk, on the
+    two-scoop task at 3,000 steps (the demo's until it moved to three scoops); the demo executes
+    whole chunks (k = 16, chosen on count's validation starts)."""
     quick = ABLATION_PROFILES["quick"]
     recipe = {"out": quick.out, "methods": quick.methods, "videos": quick.videos}
     assert (DEMO.execute, quick.execute, quick.policy_config("recat").decoder.execute) == (
@@ -153,7 +163,8 @@ def test_the_quick_ablations_are_the_demos_recipe_with_every_ablation():
         None,
         4,
     )
-    assert dataclasses.replace(DEMO, **recipe, execute=None) == quick
+    two_scoops = {"instructions": quick.instructions, "steps": 3000}  # the recipe they ran with
+    assert dataclasses.replace(DEMO, **recipe, **two_scoops, execute=None) == quick
     assert {"recat", "recurrent_only", "attention_only", "depth2"} <= set(quick.methods)
     d_states = {quick.policy_config(m).memory.d_state for m in quick.methods}
     assert {16, 64, 128} <= d_states  # the issue's sweep; the tiny preset's is 16

@@ -2,8 +2,8 @@
 
 The study of :mod:`recat_rl.study` with two methods on one task:
 
-1. collect ``demos`` expert demonstrations of ``count`` (``recat-rl collect``), two scoops then
-   the scoop put down, at 5 Hz, each from its own scene (a nominal layout with up to 3 cm of
+1. collect ``demos`` expert demonstrations of ``count`` (``recat-rl collect``), three scoops
+   then the scoop put down (:data:`COUNT_INSTRUCTION`), at 5 Hz, each from its own scene (a nominal layout with up to 3 cm of
    jitter per object and on the arm's start, drawn from the episode's seed);
 2. train the ReCAT policy and the same policy without memory (``recat-rl train``);
 3. evaluate both on ``episodes`` held-out starts (``recat-rl eval``: reset seeds from 10_000
@@ -27,16 +27,25 @@ from pathlib import Path
 
 import tyro
 
+from recat_rl.envs.count import CountEnv
 from recat_rl.files import write_json_atomic
 from recat_rl.logs import machine
 from recat_rl.study import StudyConfig, run_study
+
+COUNT_INSTRUCTION = CountEnv.make_instruction(3, flower=False)
+"""the demo's task: three scoops, then the scoop put down. A policy that cannot tell its
+decisions over the pot apart and scoops again with probability ``p`` ends after exactly N
+scoops with probability ``p^(N-1) (1 - p)``: at most 1/4 for two scoops, at most 4/27 (14.8%,
+at ``p = 2/3``) for three. With two, the memoryless policy's ceiling lay above the demo's 20%
+target for it (it reached 15-40% over three seeds); with three, a guess cannot reach it."""
 
 DEMO = StudyConfig(
     out="runs/demo",
     tasks=("count",),
     methods=("recat", "no_memory"),
     demos=40,
-    steps=3000,
+    instructions={"count": (COUNT_INSTRUCTION,)},
+    steps=4000,
     decoder_steps=32,
     episodes=20,
     threads=1,
@@ -49,7 +58,9 @@ at 5 Hz), chosen on validation starts (``benchmarks/execute_horizon.py``,
 ``benchmarks/results/execute_horizon.json``): at k = 4 the demo's policies hesitated over the
 pad with the scoop in hand until the episode ran out (ReCAT 32/40, 5 rollouts out of time); at
 k = 16 ReCAT put it down every time (40/40) and the memoryless policy still miscounted (9/40).
-The quick table keeps k = 4: there recall lost with k = 16 (``execute_horizon_quick.json``)."""
+The quick table keeps k = 4: there recall lost with k = 16 (``execute_horizon_quick.json``).
+``steps=4000``: the two-scoop task's 3,000 steps left ReCAT short of 80% on three scoops in an
+exploratory run (it stopped early; its files were not kept)."""
 
 
 def _cli(argv: list[str] | None, prog: str) -> StudyConfig:

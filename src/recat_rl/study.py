@@ -519,8 +519,9 @@ ABLATIONS = (
 parameters, the state size (the tiny preset's is 16) and the depth (2 blocks instead of 6).
 The memoryless floor is the demo's and the table's ``no_memory``."""
 ABLATION_PROFILES: dict[str, StudyConfig] = {
-    # 2 CPU cores: the demo's recipe (count, 40 demos, 3,000 steps, 20 rollouts) at the
-    # paper's k = 4 actions per chunk (the quick table's), per ablation.
+    # 2 CPU cores: the quick table's recipe on count (two scoops, 40 demos, 3,000 steps, 20
+    # rollouts; the demo's until it moved to three scoops) at the paper's k = 4 actions per
+    # chunk, per ablation.
     "quick": dataclasses.replace(
         PROFILES["quick"], out="runs/ablations_quick", tasks=("count",), methods=ABLATIONS,
         steps=3000,
