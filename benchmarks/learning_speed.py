@@ -22,7 +22,9 @@ against another checkout's package (``PYTHONPATH=SRC``), e.g. the code before a 
     python benchmarks/learning_speed.py --data /tmp/ds_speed --tree before=/tmp/before/src
 
 The script uses only APIs both trees have (``EpisodeBatches(path, batch_size)``,
-``merged_storage``, ``PolicyConfig``, ``Trainer``, ``policy.loss``); a tree that has
+``merged_storage``, ``PolicyConfig``, ``Trainer``, ``policy.loss``; the policy configuration
+and ``EpisodeBatches`` from where the tree has them, the nested configuration or the first
+release's flat one); a tree that has
 ``recat_rl.training.loss.ReCATLoss`` trains through it, as ``recat-rl train`` does. ``--after`` gives the training options of the "after" configuration
 (``decoder_steps``, ``batch_size``, ``lr``). The clock is the process's CPU time (``--threads``
 threads, 1 by default): on a machine shared with other jobs it is what a quiet machine's wall
@@ -62,16 +64,23 @@ def _worker(args: argparse.Namespace) -> dict:
     from recat_rl import keys
     from recat_rl.data.dataset import dataset_stats
     from recat_rl.data.episodes import merged_storage
-    from recat_rl.modules.configuration import DecoderConfig, PolicyConfig
     from recat_rl.training.config import TrainConfig
-    from recat_rl.training.data import EpisodeBatches
     from recat_rl.training.methods import method_config
     from recat_rl.training.trainer import Trainer
 
     opts = json.loads(args.options)
+    try:  # the nested policy configuration (since e0b00fe)
+        from recat_rl.modules.configuration import DecoderConfig, PolicyConfig
+        from recat_rl.training.data import EpisodeBatches
+
+        decoder = DecoderConfig(decoder_steps=opts["decoder_steps"])
+        base = PolicyConfig(preset="tiny", decoder=decoder)
+    except ImportError:  # the flat one before it, e.g. 571b633 (the first release)
+        from recat_rl.training.imitation import EpisodeBatches, PolicyConfig
+
+        base = PolicyConfig(preset="tiny", image_size=32, decoder_steps=opts["decoder_steps"])
     torch.manual_seed(args.seed)
     data = EpisodeBatches(args.data, opts["batch_size"])
-    base = PolicyConfig(preset="tiny", decoder=DecoderConfig(decoder_steps=opts["decoder_steps"]))
     config = method_config(args.method, base).for_data(data)
     policy = config.build()
     policy.set_normalization(dataset_stats(args.data)[keys.ACTION])
