@@ -98,7 +98,9 @@ def test_the_demo_counts_three_scoops_and_the_quick_table_two():
     of the time (two scoops: 1/4, above the demo's 20% target for the memoryless policy)."""
     assert DEMO.env_options("count")["instruction"] == COUNT_INSTRUCTION
     assert "three scoops" in COUNT_INSTRUCTION and "flower" not in COUNT_INSTRUCTION
-    assert CountEnv(COUNT_INSTRUCTION, render_images=False).count_target == 3
+    env = CountEnv(COUNT_INSTRUCTION, render_images=False)
+    assert env.count_target == 3
+    env.close()
     cfg = PROFILES["quick"]
     assert cfg.env_options("count")["instruction"] == SHORT_INSTRUCTION
     timer = cfg.env_options("timer")["instruction"]
