@@ -78,7 +78,7 @@ def bench(argv: list[str] | None = None) -> int:
     config, the demonstration and evaluation seeds, per method the rollouts, successes and
     success rate with its Wilson interval, the stage table (the share of rollouts per stage,
     e.g. 1 / 2 / 3+ scoops), the peak memory (per method in evaluation, and the peak resident
-    set of this process, training included, and of its largest child process, an env worker),
+    set of this process and of its largest child process, a training or an env worker),
     the wall time of every stage and in total, and the machine and code commit it ran on."""
     result = run_study(_cli(argv, "recat-rl bench demo"))
     methods = {}
