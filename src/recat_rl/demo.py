@@ -61,7 +61,7 @@ pad with the scoop in hand until the episode ran out (ReCAT 32/40, 5 rollouts ou
 k = 16 ReCAT put it down every time (40/40) and the memoryless policy still miscounted (9/40).
 The quick table keeps k = 4: there recall lost with k = 16 (``execute_horizon_quick.json``).
 ``steps=4000``: the two-scoop task's 3,000 steps left ReCAT short of 80% on three scoops in an
-exploratory run (it stopped early; its files were not kept)."""
+exploratory run (it stopped early; its output was not committed)."""
 
 
 def _cli(argv: list[str] | None, prog: str) -> StudyConfig:
