@@ -2,9 +2,8 @@
 
 The demo's recipe (:data:`recat_rl.demo.DEMO`: ``count`` with three scoops, 40 demonstrations
 in the narrow layout distribution, tiny preset, 4,000 steps, the two policies trained side by
-side with one thread each; ``learning_curves.json`` was measured on the two-scoop recipe of
-then, 3,000 steps) with ``--checkpoints`` evenly spaced checkpoints kept. Every checkpoint of
-both policies is then evaluated on the demo's 20 held-out rollouts (reset seeds ``EVAL_SEED + i``,
+side with one thread each) with ``--checkpoints`` evenly spaced checkpoints kept. Every
+checkpoint of both policies is then evaluated on the demo's 20 held-out rollouts (reset seeds ``EVAL_SEED + i``,
 disjoint from the demonstrations': checked), two evaluations at a time.
 
 A checkpoint's time is its training's own clock: the sum, over the trainer's log windows up to
