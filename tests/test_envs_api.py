@@ -145,3 +145,18 @@ def test_layout_seed_keeps_the_recall_cue_random_and_clear_of_the_plate():
     assert len(set(plates)) == 1 and len(set(starts)) == 6
     with pytest.raises(ValueError, match="layout_seed"):
         RecallEnv(render_images=False, layout_seed=-1)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_the_first_observation_shows_the_arm_at_its_start_posture(task):
+    """Reset lets the objects settle for one control period with the arm held where it was put:
+    the first proprio is the start posture (before, the arm sagged under gravity by up to 0.9
+    rad per joint in that period, then snapped back at the first step)."""
+    env = gym.make(TASKS[task].gym_id, render_images=False, layout_seed=0, layout_jitter=0.03)
+    try:
+        obs, _ = env.reset(seed=1)
+        arm = env.unwrapped.arm
+        np.testing.assert_allclose(obs["observation"]["proprio"][:7], arm._q, atol=1e-5)
+        np.testing.assert_allclose(arm.joints(), env.unwrapped.home, atol=1e-5)
+    finally:
+        env.close()

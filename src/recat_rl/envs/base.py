@@ -249,6 +249,15 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
     def box(self, half, pos, rgba, mass=0.0) -> int:
         return add_box(self.client, half, pos, rgba, mass)
 
+    def _advance(self) -> None:
+        """One control period of physics, the arm tracking its commanded target (at reset: its
+        start posture, so that the first observation shows the arm where it was put, not
+        sagged under gravity while the objects settle)."""
+        for _ in range(self.substeps):
+            self.arm.track(1.0 / SIM_HZ)
+            p.stepSimulation(physicsClientId=self.client)
+        self.arm.sync()
+
     # -- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if self.client is None:
@@ -273,8 +282,7 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
         self.build_scene(options)
         if options:
             raise ValueError(f"options: unknown keys {sorted(options)} for task {self.task!r}")
-        for _ in range(self.substeps):
-            p.stepSimulation(physicsClientId=c)
+        self._advance()  # the objects settle for one control period, the arm held at its start
         return self._observation(), self._info()
 
     def step(self, action):
@@ -292,10 +300,7 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
                 stacklevel=2,
             )
         self.arm.command(action)
-        for _ in range(self.substeps):
-            self.arm.track(1.0 / SIM_HZ)
-            p.stepSimulation(physicsClientId=self.client)
-        self.arm.sync()
+        self._advance()
         self.arm.update_grasp()
         self.t += 1
         terminated = bool(self.update_stage())
