@@ -104,3 +104,41 @@ def test_cue_slots_must_be_a_small_count(bad):
 def test_cue_slots_need_a_nominal_scene():
     with pytest.raises(ValueError, match="give a layout_seed"):
         RecallEnv(render_images=False, cue_slots=3)
+
+
+HELD = RecallEnv.make_instruction(held=True)
+
+
+def test_held_start_grips_the_sponge_where_it_rests_and_the_expert_returns_it():
+    """The CPU studies' recall: the episode starts with the gripper closed on the sponge at its
+    start (one of three places), so the start is in the arm's own first pose; the expert lifts
+    it, puts it on the plate and back, in fewer steps than the variant that picks it first."""
+    env = RecallEnv(
+        HELD, image_size=32, control_hz=5, layout_seed=0, layout_jitter=0.03, cue_slots=3
+    )
+    first, lengths = {}, []
+    for seed in range(6):
+        obs, info = env.reset(seed=seed)
+        assert env.arm.held == env.sponge and not info["on_plate"]
+        np.testing.assert_allclose(env.arm.grasp_point()[:2], env.start_xy, atol=0.005)
+        first[tuple(env.start_xy)] = obs["observation"]["proprio"]
+        traj = expert_trajectory(env, seed)
+        assert traj.infos[-1]["success"] and traj.infos[-1]["return_error"] < 0.01
+        lengths.append(len(traj.actions))
+    assert len(first) >= 2  # different places, different first poses
+    a, b = list(first.values())[:2]
+    assert np.abs(a - b).max() > 0.1
+    picking = RecallEnv(
+        render_images=False, control_hz=5, layout_seed=0, layout_jitter=0.03, cue_slots=3
+    )
+    assert max(lengths) < min(len(expert_trajectory(picking, s).actions) for s in range(3))
+    picking.close()
+    env.close()
+
+
+def test_held_is_read_from_the_instruction():
+    env = RecallEnv(HELD, render_images=False)
+    assert env.start_held
+    env.reset(seed=0, options={"instruction": RecallEnv.make_instruction()})
+    assert not env.start_held and env.arm.held is None
+    env.close()

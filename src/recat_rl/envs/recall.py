@@ -7,7 +7,15 @@ plate, is released on the table off the plate; success is a return within ``radi
 3 cm; the paper uses 2-4 cm) of the start centre.
 
 Instruction: ``"put the sponge on the plate, then put it back where it was"``. Default episode
-limit: 20 s (300 steps at 15 Hz).
+limit: 20 s (300 steps at 15 Hz). The instruction may name the sponge as already gripped
+instead, ``"put the sponge in the gripper on the plate, then put it back where it was"``
+(:meth:`RecallEnv.make_instruction` with ``held=True``): the episode then starts with the
+gripper closed on the sponge where it rests at its start, so the first pick is done. The memory
+demand is the same (once the sponge has left, nothing in the scene shows where it was; at the
+start, the arm's own pose does); what goes is the visual search for a small object at one of
+several places in a 32-pixel view, which is the CPU studies' variant: a small policy trained
+for minutes went to a place without the sponge and never picked it in most rollouts, so no
+method got past the first stage and memory could not decide the outcome.
 
 Stage fields (``info``): ``on_plate`` (the sponge was released on the plate), ``returned``
 (released off the plate after that), ``return_error`` (m, distance from the start at the
@@ -34,11 +42,14 @@ import numpy as np
 
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
-from recat_rl.envs.experts import HOVER, OPEN, Planner
+from recat_rl.envs.experts import CLOSED, HOVER, OPEN, Planner
 from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column
 
 SPONGE_HALF = (0.045, 0.025, 0.02)  # 9 x 5 x 4 cm: a few pixels more in 32 px views
 PLATE_RADIUS, PLATE_HEIGHT = 0.07, 0.01
+HELD = "in the gripper"
+"""the words of an instruction that starts the episode with the sponge gripped"""
+HELD_WIDTH = 0.04  # the fingers closed on the sponge (below its grasp width of 0.06)
 
 
 class RecallEnv(PandaTaskEnv):
@@ -60,8 +71,16 @@ class RecallEnv(PandaTaskEnv):
         self.radius = float(radius)
         super().__init__(*args, **kwargs)
 
-    def make_instruction(self) -> str:
-        return "put the sponge on the plate, then put it back where it was"
+    @classmethod
+    def make_instruction(cls, held: bool = False) -> str:
+        """The task's instruction; ``held``: the episode starts with the sponge gripped.
+
+        Examples:
+            >>> RecallEnv.make_instruction(held=True)
+            'put the sponge in the gripper on the plate, then put it back where it was'
+        """
+        sponge = "the sponge in the gripper" if held else "the sponge"
+        return f"put {sponge} on the plate, then put it back where it was"
 
     def parse_instruction(self, instruction: str) -> None:
         if not isinstance(instruction, str) or "sponge" not in instruction.lower():
@@ -69,6 +88,7 @@ class RecallEnv(PandaTaskEnv):
                 f"instruction {instruction!r}: expected an instruction about the sponge, e.g. "
                 f"{self.make_instruction()!r}"
             )
+        self.start_held = HELD in instruction.lower()
 
     def step_limit(self) -> int:
         return self.steps(20.0)
@@ -85,10 +105,13 @@ class RecallEnv(PandaTaskEnv):
             (*self.plate_xy, PLATE_HEIGHT / 2),
             (0.95, 0.95, 0.95, 1.0),
         )
-        self.sponge = self.box(
-            SPONGE_HALF, (*self.start_xy, SPONGE_HALF[2]), (0.95, 0.85, 0.2, 1.0), mass=0.05
-        )
+        rest = (*self.start_xy, SPONGE_HALF[2])
+        if self.start_held:  # gripping it where it rests (as after the pick's close)
+            self.arm.reset(self.arm.solve_ik(np.array(rest)), HELD_WIDTH)
+        self.sponge = self.box(SPONGE_HALF, rest, (0.95, 0.85, 0.2, 1.0), mass=0.05)
         self.arm.make_graspable(self.sponge, grasp_width=0.06)
+        if self.start_held:
+            self.arm.attach(self.sponge)
         self.on_plate = False
         self.returned = False
         self.return_error = -1.0
@@ -121,9 +144,13 @@ class RecallEnv(PandaTaskEnv):
         return bool(self.returned and self.return_error <= self.radius)
 
     def expert_plan(self, plan: Planner) -> None:
-        """Sponge to the plate, release, pick it again, back to the start."""
+        """Sponge to the plate (lifted from its start, or picked there first), release, pick it
+        again, back to the start."""
         z = SPONGE_HALF[2]
-        plan.pick(self.start_xy, z)
+        if self.start_held:
+            plan.go(*self.start_xy, HOVER, CLOSED, 10)
+        else:
+            plan.pick(self.start_xy, z)
         plan.place(self.plate_xy, PLATE_HEIGHT + z + 0.004)
         # lifting it off the plate (higher than on the way in): the same view whatever the
         # start (grasping it where it rests, 4 mm below the release height, so that the view
