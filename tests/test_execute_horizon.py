@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from recat_rl.study import VALIDATION_SEED, StudyConfig, collect_demos, run_study
+from recat_rl.study import PROFILES, VALIDATION_SEED, StudyConfig, collect_demos, run_study
 from recat_rl.training.imitation import load_policy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -35,6 +35,16 @@ def test_execute_sets_every_methods_actions_per_chunk():
         assert StudyConfig().policy_config(method).decoder.execute == 4  # the preset's
     with pytest.raises(ValueError, match="decoder.execute: expected at most decoder.horizon=16"):
         StudyConfig(execute=17).policy_config("recat")
+
+
+def test_execute_by_task_sets_k_for_the_tasks_it_names():
+    cfg = StudyConfig(execute=2, execute_by_task={"count": 16})
+    assert cfg.policy_config("recat", "count").decoder.execute == 16
+    assert cfg.policy_config("recat", "timer").decoder.execute == 2  # the study's k
+    assert cfg.policy_config("recat").decoder.execute == 2
+    quick = PROFILES["quick"]
+    ks = {t: quick.policy_config("recat", t).decoder.execute for t in quick.tasks}
+    assert ks == {"count": 16, "timer": 16, "recall": 4}
 
 
 def test_the_trained_policy_executes_the_studys_k(study):

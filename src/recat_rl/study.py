@@ -39,7 +39,8 @@ tables). ``layout_seed=None`` randomises the
 whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
 15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
 the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` waiting 8 s and
-taking the pot off, :data:`TIMER_INSTRUCTION`) are the CPU demo's shorter episodes;
+taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting with the sponge gripped,
+:data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes;
 ``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its window keeps
 its length in seconds.
 
@@ -69,6 +70,7 @@ import torch
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.data.episodes import read_manifest
 from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
+from recat_rl.envs.recall import RecallEnv
 from recat_rl.envs.timer import TimerEnv
 from recat_rl.evaluation.evaluate import evaluate
 from recat_rl.evaluation.report import (
@@ -99,6 +101,11 @@ TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True)
 """the CPU studies' timer: a wait of 8 s, longer than the short-history baseline's window (8
 frames 1/3 s apart at 5 Hz, 4.2 s), as the paper's 30 s wait is longer than its; then the pot
 taken off the stove where it stands, not a second pick-and-place of a small object"""
+RECALL_INSTRUCTION = RecallEnv.make_instruction(held=True)
+"""the CPU studies' recall: the episode starts with the sponge gripped where it rests, so that
+what a small policy has to learn is where to bring it back, not to find a small object at one
+of three places in a 32-pixel view (with the first pick, every method of the quick table got
+the sponge onto the plate in only 40-45% of its rollouts)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +129,11 @@ class StudyConfig:
     control_hz: float = 5.0
     """control rate of collection and evaluation (Hz, a divisor of 240)"""
     instructions: dict[str, tuple[str, ...]] = dataclasses.field(
-        default_factory=lambda: {"count": (SHORT_INSTRUCTION,), "timer": (TIMER_INSTRUCTION,)}
+        default_factory=lambda: {
+            "count": (SHORT_INSTRUCTION,),
+            "timer": (TIMER_INSTRUCTION,),
+            "recall": (RECALL_INSTRUCTION,),
+        }
     )
     """instructions per task (a task not named gets its default; several: demonstration and
     evaluation rollout i get instructions[i % n], one policy learns them all)"""
@@ -157,14 +168,18 @@ class StudyConfig:
     execute: int | None = None
     """k: actions executed from each sampled chunk before the next, for every method (None: the
     preset's, the paper's k=4); at most the chunk's horizon K=16"""
+    execute_by_task: dict[str, int] = dataclasses.field(default_factory=dict)
+    """k for the tasks named (over ``execute``), e.g. ``{"count": 16}``: chosen per task on
+    validation starts (``benchmarks/execute_horizon.py``)"""
 
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
         return [(task, method) for task in self.tasks for method in self.methods]
 
-    def policy_config(self, method: str) -> PolicyConfig:
-        """The method's policy; a short history keeps its window in seconds at ``control_hz``;
-        ``execute`` (when given) sets every method's actions per chunk."""
+    def policy_config(self, method: str, task: str | None = None) -> PolicyConfig:
+        """The method's policy (on ``task``); a short history keeps its window in seconds at
+        ``control_hz``; ``execute_by_task[task]``, else ``execute`` (when given), sets every
+        method's actions per chunk."""
         base = PolicyConfig(
             preset=self.preset,
             encoder=EncoderConfig(image_size=self.image_size),
@@ -173,8 +188,9 @@ class StudyConfig:
         cfg = method_config(method, base)
         stride = max(1, round(cfg.memory.history_stride * self.control_hz / REFERENCE_HZ))
         changes: dict[str, Any] = {"memory.history_stride": stride}
-        if self.execute is not None:
-            changes["decoder.execute"] = self.execute
+        execute = self.execute_by_task.get(task, self.execute) if task else self.execute
+        if execute is not None:
+            changes["decoder.execute"] = execute
         return cfg.override(changes)
 
     def env_options(self, task: str) -> dict[str, Any]:
@@ -249,14 +265,15 @@ def check_trained_as_asked(run: Path, policy: PolicyConfig) -> None:
         )
 
 
-def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
+def _train(cfg: StudyConfig, task: str, method: str) -> None:
+    data, run = Path(cfg.out) / task / "demos", Path(cfg.out) / task / method
     ckpt = latest_checkpoint(run)
     if ckpt is not None and load_checkpoint(ckpt).trainer_state["step"] >= cfg.steps:
         return  # finished earlier
     train(
         ImitationConfig(
             data=str(data),
-            policy=cfg.policy_config(method),
+            policy=cfg.policy_config(method, task),
             train=TrainConfig(
                 steps=cfg.steps,
                 batch_size=cfg.batch_size,
@@ -273,12 +290,12 @@ def _train(cfg: StudyConfig, data: Path, run: Path, method: str) -> None:
     )
 
 
-def _timed_train(cfg: StudyConfig, data: Path, run: Path, method: str) -> float:
+def _timed_train(cfg: StudyConfig, task: str, method: str) -> float:
     """:func:`_train` in this process (``threads`` torch threads); returns its wall time."""
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
-    _train(cfg, data, run, method)
+    _train(cfg, task, method)
     return time.perf_counter() - t0
 
 
@@ -293,12 +310,9 @@ def train_runs(cfg: StudyConfig, runs: list[tuple[str, str]]) -> dict[tuple[str,
     out = Path(cfg.out)
     order = sorted(runs, key=lambda run: -_demo_steps(out / run[0] / "demos"))  # stable
     if cfg.train_workers == 1 or len(order) == 1:
-        return {(t, m): _timed_train(cfg, out / t / "demos", out / t / m, m) for t, m in order}
+        return {(t, m): _timed_train(cfg, t, m) for t, m in order}
     with worker_pool(cfg.train_workers) as pool:
-        futures = {
-            (t, m): pool.submit(_timed_train, cfg, out / t / "demos", out / t / m, m)
-            for t, m in order
-        }
+        futures = {(t, m): pool.submit(_timed_train, cfg, t, m) for t, m in order}
         return {run: futures[run].result() for run in runs}
 
 
@@ -359,7 +373,8 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
         cfg.policy_config(method)  # fail on an unknown method before any work
     for task, method in cfg.runs():  # and on a run trained with another policy
         if latest_checkpoint(Path(cfg.out) / task / method) is not None:
-            check_trained_as_asked(Path(cfg.out) / task / method, cfg.policy_config(method))
+            run = Path(cfg.out) / task / method
+            check_trained_as_asked(run, cfg.policy_config(method, task))
     if cfg.checkpoints < 1:
         raise ValueError(f"checkpoints: expected a positive int, got {cfg.checkpoints}")
     if cfg.threads is not None:
@@ -447,6 +462,9 @@ PROFILES: dict[str, StudyConfig] = {
         videos=0,
         threads=1,
         train_workers=2,
+        # whole chunks on count and timer, the paper's k = 4 on recall: each task's best for
+        # ReCAT on validation starts (execute_horizon.json, execute_horizon_quick.json)
+        execute_by_task={"count": 16, "timer": 16},
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
     "full": StudyConfig(
@@ -494,7 +512,12 @@ INSTRUCTION_PROFILES: dict[str, StudyConfig] = {
     # 2 CPU cores: the quick table's recipe and scenes, no flower; 20 demos and 20 rollouts
     # per instruction.
     "quick": _instruction_profile(
-        PROFILES["quick"], "runs/instructions_quick", False, demos=60, episodes=60
+        PROFILES["quick"],
+        "runs/instructions_quick",
+        False,
+        demos=60,
+        episodes=60,
+        execute_by_task={},  # k = 4, the recipe instructions.json was measured with
     ),
     # One GPU: the full table's recipe, fully random scenes; 30 demos and 20 rollouts per
     # instruction.
@@ -524,7 +547,7 @@ ABLATION_PROFILES: dict[str, StudyConfig] = {
     # chunk, per ablation.
     "quick": dataclasses.replace(
         PROFILES["quick"], out="runs/ablations_quick", tasks=("count",), methods=ABLATIONS,
-        steps=3000,
+        steps=3000, execute_by_task={},
     ),
     # One GPU: the full table's recipe on the three memory tasks.
     "full": dataclasses.replace(PROFILES["full"], out="runs/ablations_full", methods=ABLATIONS),
