@@ -59,7 +59,9 @@ at 5 Hz), chosen on validation starts (``benchmarks/execute_horizon.py``,
 ``benchmarks/results/execute_horizon.json``): at k = 4 the demo's policies hesitated over the
 pad with the scoop in hand until the episode ran out (ReCAT 32/40, 5 rollouts out of time); at
 k = 16 ReCAT put it down every time (40/40) and the memoryless policy still miscounted (9/40).
-The quick table keeps k = 4: there recall lost with k = 16 (``execute_horizon_quick.json``).
+The quick table executes whole chunks on count and timer and keeps k = 4 on recall
+(``StudyConfig.execute_by_task``): each task's best for ReCAT on validation starts (recall lost
+with k = 16, ``execute_horizon_quick.json``).
 ``steps=4000``: the two-scoop task's 3,000 steps left ReCAT short of 80% on three scoops in an
 exploratory run (it stopped early; its output was not committed)."""
 

@@ -10,7 +10,8 @@ Instruction: ``"put the sponge on the plate, then put it back where it was"``. D
 limit: 20 s (300 steps at 15 Hz). The instruction may name the sponge as already gripped
 instead, ``"put the sponge in the gripper on the plate, then put it back where it was"``
 (:meth:`RecallEnv.make_instruction` with ``held=True``): the episode then starts with the
-gripper closed on the sponge where it rests at its start, so the first pick is done. The memory
+gripper closed on the sponge where it rests at its start, so the first pick is done (and the
+arm starts there, not at a jittered home: ``layout_jitter`` moves only the plate). The memory
 demand is the same (once the sponge has left, nothing in the scene shows where it was; at the
 start, the arm's own pose does); what goes is the visual search for a small object at one of
 several places in a 32-pixel view, which is the CPU studies' variant: a small policy trained
