@@ -45,6 +45,9 @@ def test_execute_by_task_sets_k_for_the_tasks_it_names():
     quick = PROFILES["quick"]
     ks = {t: quick.policy_config("recat", t).decoder.execute for t in quick.tasks}
     assert ks == {"count": 16, "timer": 16, "recall": 4}
+    with pytest.raises(ValueError, match=r"execute_by_task: unknown tasks \['cont'\]"):
+        run_study(StudyConfig(out="never/made", execute_by_task={"cont": 16}))
+    assert not Path("never/made").exists()
 
 
 def test_the_trained_policy_executes_the_studys_k(study):

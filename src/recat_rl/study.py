@@ -69,6 +69,7 @@ import torch
 
 from recat_rl.data.collect import CollectConfig, collect
 from recat_rl.data.episodes import read_manifest
+from recat_rl.envs import TASKS
 from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
 from recat_rl.envs.recall import RecallEnv
 from recat_rl.envs.timer import TimerEnv
@@ -371,6 +372,11 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     """Run the study (module docstring); returns what ``table.json`` holds."""
     for method in cfg.methods:
         cfg.policy_config(method)  # fail on an unknown method before any work
+    unknown = sorted(set(cfg.execute_by_task) - set(TASKS))
+    if unknown:
+        raise ValueError(
+            f"execute_by_task: unknown tasks {unknown}; expected some of {sorted(TASKS)}"
+        )
     for task, method in cfg.runs():  # and on a run trained with another policy
         if latest_checkpoint(Path(cfg.out) / task / method) is not None:
             run = Path(cfg.out) / task / method
