@@ -133,3 +133,37 @@ def test_memoryless_replay_cannot_time_the_take_off(seen):
 def test_an_instruction_ends_with_the_pepper_or_the_take_off(env, text):
     with pytest.raises(ValueError, match="exactly one of them"):
         env.reset(seed=0, options={"instruction": text})
+
+
+def test_held_start_grips_the_pot_where_it_rests_and_the_expert_times_the_wait():
+    """The CPU studies' timer: the episode starts with the gripper closed on the pot where it
+    rests, so the first pick is done and the wait is what is left to learn; the expert carries
+    the pot to the stove, waits, takes it off, in fewer steps than the variant that picks it."""
+    held = TimerEnv.make_instruction(8, take_off=True, held=True)
+    env = TimerEnv(held, render_images=False, control_hz=5, layout_seed=0, layout_jitter=0.03)
+    lengths = []
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        assert env.start_held and env.arm.held == env.pot and not info["pot_on_stove"]
+        np.testing.assert_allclose(env.arm.grasp_point()[:2], env.pot_xy, atol=0.005)
+        traj = expert_trajectory(env, seed)
+        last = traj.infos[-1]
+        assert last["success"] and last["pot_taken_off"] and abs(last["wait_s"] - 8) <= 0.8
+        lengths.append(len(traj.actions))
+    picking = TimerEnv.make_instruction(8, take_off=True)
+    options = {"instruction": picking}
+    assert max(lengths) < min(
+        len(expert_trajectory(env, s, options=options).actions) for s in range(3)
+    )
+    env.reset(seed=0, options=options)  # the instruction switches the variant per reset
+    assert not env.start_held and env.arm.held is None
+    env.close()
+
+
+def test_memoryless_replay_cannot_time_a_held_start(seen):
+    """The held start removes the first pick, not the memory demand."""
+    options = {"instruction": TimerEnv.make_instruction(3, take_off=True, held=True)}
+    traj = expert_trajectory(seen, 5, options=options)
+    policy = MemorylessPolicy([traj])
+    last = policy.rollout(seen, 5, max_steps=len(traj.actions) + 30, options=options)[-1]
+    assert last["pot_on_stove"] and not last["left_wait"] and not last["success"]

@@ -67,6 +67,9 @@ from recat_rl.envs.camera import CAMERAS, side_image, wrist_image
 from recat_rl.envs.robot import ACTION_HIGH, ACTION_LOW, HOME, MAX_WIDTH, Panda
 from recat_rl.envs.stages import StagedTask
 
+HELD_WIDTH = 0.04
+"""the fingers' width at a held start (closed below the grasp width of every held object)"""
+
 if TYPE_CHECKING:
     from recat_rl.envs.experts import Planner
 
@@ -248,6 +251,15 @@ class PandaTaskEnv(gym.Env, StagedTask, abc.ABC):
 
     def box(self, half, pos, rgba, mass=0.0) -> int:
         return add_box(self.client, half, pos, rgba, mass)
+
+    def start_holding(self, body: int, rest: tuple[float, float, float]) -> None:
+        """Start the episode gripping ``body`` (graspable) where it rests, its centre at
+        ``rest``, as right after a pick's close: the arm is put with its grasp point there,
+        fingers at :data:`HELD_WIDTH`, and ``body`` welded to the hand (for instructions with
+        :data:`~recat_rl.envs.instructions.HELD`, read by
+        :func:`~recat_rl.envs.instructions.starts_held`)."""
+        self.arm.reset(self.arm.solve_ik(np.asarray(rest, dtype=np.float64)), HELD_WIDTH)
+        self.arm.attach(body)
 
     def _advance(self) -> None:
         """One control period of physics, the arm tracking its commanded target (at reset: its

@@ -1,5 +1,9 @@
 """Reading the task parameter (a count or a duration) out of a language instruction.
 
+An instruction that names the object as :data:`HELD` (``"the sponge in the gripper"``, ``"the
+pot in the gripper"``) starts the episode with the gripper closed on it where it rests
+(:func:`starts_held`; the tasks that support it say so).
+
 A number is written as a digit string or an English word ("two", "3"). The tasks state which
 values they support; anything else is a ``ValueError`` that names the instruction and the
 supported values, so a typo never silently falls back to a default.
@@ -36,6 +40,8 @@ WORDS = {
     "ten": 10,
 }
 NAMES = {v: k for k, v in WORDS.items() if k not in ("a", "an")}
+HELD = "in the gripper"
+"""the words of an instruction that starts the episode with its object gripped"""
 
 
 def parse_number(instruction: str, unit: str, supported: Sequence[int]) -> int:
@@ -66,3 +72,13 @@ def parse_number(instruction: str, unit: str, supported: Sequence[int]) -> int:
 def number_word(n: int) -> str:
     """The English word of a small integer (``2 -> 'two'``)."""
     return NAMES[n]
+
+
+def starts_held(instruction: str) -> bool:
+    """Whether ``instruction`` names its object as already gripped (:data:`HELD`).
+
+    Examples:
+        >>> starts_held("put the pot in the gripper on the stove, wait two seconds, ..."), starts_held("put the pot on the stove")
+        (True, False)
+    """
+    return HELD in instruction.lower()

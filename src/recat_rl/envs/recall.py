@@ -44,13 +44,11 @@ import numpy as np
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.experts import CLOSED, HOVER, OPEN, Planner
+from recat_rl.envs.instructions import starts_held
 from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column
 
 SPONGE_HALF = (0.045, 0.025, 0.02)  # 9 x 5 x 4 cm: a few pixels more in 32 px views
 PLATE_RADIUS, PLATE_HEIGHT = 0.07, 0.01
-HELD = "in the gripper"
-"""the words of an instruction that starts the episode with the sponge gripped"""
-HELD_WIDTH = 0.04  # the fingers closed on the sponge (below its grasp width of 0.06)
 
 
 class RecallEnv(PandaTaskEnv):
@@ -89,7 +87,7 @@ class RecallEnv(PandaTaskEnv):
                 f"instruction {instruction!r}: expected an instruction about the sponge, e.g. "
                 f"{self.make_instruction()!r}"
             )
-        self.start_held = HELD in instruction.lower()
+        self.start_held = starts_held(instruction)
 
     def step_limit(self) -> int:
         return self.steps(20.0)
@@ -107,12 +105,10 @@ class RecallEnv(PandaTaskEnv):
             (0.95, 0.95, 0.95, 1.0),
         )
         rest = (*self.start_xy, SPONGE_HALF[2])
-        if self.start_held:  # gripping it where it rests (as after the pick's close)
-            self.arm.reset(self.arm.solve_ik(np.array(rest)), HELD_WIDTH)
         self.sponge = self.box(SPONGE_HALF, rest, (0.95, 0.85, 0.2, 1.0), mass=0.05)
         self.arm.make_graspable(self.sponge, grasp_width=0.06)
         if self.start_held:
-            self.arm.attach(self.sponge)
+            self.start_holding(self.sponge, rest)
         self.on_plate = False
         self.returned = False
         self.return_error = -1.0

@@ -17,7 +17,12 @@ durations of 2 to 10 whole seconds are supported. Default episode limit:
 by :data:`TAKE_OFF_HEIGHT`, which ends the episode. The timing is the same; what follows it is a
 grasp where the hand already is instead of a second pick-and-place of a small object, which is
 the CPU studies' variant: it leaves the wait, not the pepper, as what a small policy has to
-learn.
+learn. The instruction may also name the pot as already gripped, ``"put the pot in the gripper
+on the stove, ..."`` (``held=True``): the episode then starts with the gripper closed on the pot
+where it rests (the arm starts there, not at a jittered home), so the first pick is done. The
+wait is the same (nothing in the scene shows the time since the release); what goes is a grasp
+of a small object found in a 32-pixel view, which the CPU studies' policies missed in 9 of 20
+ReCAT rollouts of the quick table at 0de34f4 (they went to the stove with an empty gripper).
 
 Stage fields (``info``): ``pot_on_stove``, ``wait_s`` (seconds waited so far, final once the
 wait ended), ``left_wait``, ``wait_early`` / ``wait_late`` (left before / after the window),
@@ -45,7 +50,7 @@ import numpy as np
 from recat_rl.envs._assets import add_cylinder
 from recat_rl.envs.base import PandaTaskEnv
 from recat_rl.envs.experts import CLOSED, HOVER, OPEN, Planner
-from recat_rl.envs.instructions import number_word, parse_number
+from recat_rl.envs.instructions import HELD, number_word, parse_number, starts_held
 from recat_rl.envs.stages import StageColumn, Stages, field_column, success_column, uniform
 
 SUPPORTED_SECONDS = range(2, 11)
@@ -84,15 +89,19 @@ class TimerEnv(PandaTaskEnv):
         super().__init__(*args, **kwargs)
 
     @classmethod
-    def make_instruction(cls, seconds: int = 3, take_off: bool = False) -> str:
-        """The instruction to wait ``seconds``, then add the pepper (or take the pot off).
+    def make_instruction(cls, seconds: int = 3, take_off: bool = False, held: bool = False) -> str:
+        """The instruction to wait ``seconds``, then add the pepper (or take the pot off);
+        ``held``: the episode starts with the pot gripped.
 
         Examples:
             >>> TimerEnv.make_instruction(8, take_off=True)
             'put the pot on the stove, wait eight seconds, then take the pot off the stove'
+            >>> TimerEnv.make_instruction(8, take_off=True, held=True)[:35]
+            'put the pot in the gripper on the s'
         """
         last = TAKE_OFF if take_off else PEPPER
-        return f"put the pot on the stove, wait {number_word(seconds)} seconds, {last}"
+        pot = f"the pot {HELD}" if held else "the pot"
+        return f"put {pot} on the stove, wait {number_word(seconds)} seconds, {last}"
 
     def parse_instruction(self, instruction: str) -> None:
         self.wait_target = float(parse_number(instruction, "second", SUPPORTED_SECONDS))
@@ -103,6 +112,7 @@ class TimerEnv(PandaTaskEnv):
                 f"{TAKE_OFF!r} (exactly one of them)"
             )
         self.take_off = "off the stove" in text
+        self.start_held = starts_held(instruction)
 
     def step_limit(self) -> int:
         return self.steps(260 / 15 + 2 * self.wait_target)
@@ -130,6 +140,8 @@ class TimerEnv(PandaTaskEnv):
         )
         self.arm.make_graspable(self.pot, grasp_width=2 * POT_RADIUS + 0.005)
         self.arm.make_graspable(self.pepper, grasp_width=0.04)
+        if self.start_held:
+            self.start_holding(self.pot, (*self.pot_xy, POT_HEIGHT / 2))
         self.pot_on_stove = False
         self.wait_start: int | None = None
         self.wait_anchor: np.ndarray | None = None
@@ -205,9 +217,13 @@ class TimerEnv(PandaTaskEnv):
         return bool(stage["pot_on_stove"] and stage["wait_ok"] and self.finished)
 
     def expert_plan(self, plan: Planner) -> None:
-        """Pot to the stove, keep still for T (label ``"wait"``), pepper into the pot (or the pot
-        gripped again and lifted off the stove)."""
-        plan.pick(self.pot_xy, POT_HEIGHT / 2)
+        """Pot to the stove (lifted from where it rests, or picked there first), keep still for
+        T (label ``"wait"``), pepper into the pot (or the pot gripped again and lifted off the
+        stove)."""
+        if self.start_held:
+            plan.go(*self.pot_xy, HOVER, CLOSED, 10)
+        else:
+            plan.pick(self.pot_xy, POT_HEIGHT / 2)
         stove_z = STOVE_TOP + POT_HEIGHT / 2 + 0.004
         plan.go(*self.stove_xy, HOVER, CLOSED, 18)
         plan.go(*self.stove_xy, stove_z, CLOSED, 10)
