@@ -105,6 +105,7 @@ def test_the_demo_counts_three_scoops_and_the_quick_table_two():
     assert cfg.env_options("count")["instruction"] == SHORT_INSTRUCTION
     timer = cfg.env_options("timer")["instruction"]
     assert timer == TIMER_INSTRUCTION and "eight seconds" in timer and "off the stove" in timer
+    assert "the pot in the gripper" in timer
     assert cfg.env_options("recall")["cue_slots"] == 3
 
 

@@ -38,8 +38,8 @@ comparison is about (what the policy must remember, not visual generalisation ov
 tables). ``layout_seed=None`` randomises the
 whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
 15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
-the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` waiting 8 s and
-taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting with the sponge gripped,
+the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` starting with the pot
+gripped, waiting 8 s and taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting with the sponge gripped,
 :data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes;
 ``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its window keeps
 its length in seconds.
@@ -98,10 +98,12 @@ on rollouts from ``VALIDATION_SEED + i``, apart from the demonstrations and from
 evaluation's seeds (``benchmarks/execute_horizon.py``)"""
 REFERENCE_HZ = 15.0
 """the control rate at which the methods' step counts (``history_stride``) are given"""
-TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True)
-"""the CPU studies' timer: a wait of 8 s, longer than the short-history baseline's window (8
-frames 1/3 s apart at 5 Hz, 4.2 s), as the paper's 30 s wait is longer than its; then the pot
-taken off the stove where it stands, not a second pick-and-place of a small object"""
+TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True, held=True)
+"""the CPU studies' timer: the episode starts with the pot gripped where it rests; a wait of
+8 s, longer than the short-history baseline's window (8 frames 1/3 s apart at 5 Hz, 4.2 s), as
+the paper's 30 s wait is longer than its; then the pot taken off the stove where it stands, not
+a second pick-and-place of a small object (with the first pick, 9 of the quick table's 20
+ReCAT rollouts at 0de34f4 went to the stove without the pot)"""
 RECALL_INSTRUCTION = RecallEnv.make_instruction(held=True)
 """the CPU studies' recall: the episode starts with the sponge gripped where it rests, so that
 what a small policy has to learn is where to bring it back, not to find a small object at one
