@@ -139,6 +139,21 @@ def test_unknown_method_fails_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "d").exists()
 
 
+def test_steps_by_task_sets_the_training_steps_of_the_tasks_it_names(study, tmp_path):
+    cfg, _ = study
+    longer = dataclasses.replace(cfg, out=str(tmp_path), steps_by_task={"recall": 4})
+    for task in cfg.tasks:
+        shutil.copytree(f"{cfg.out}/{task}/demos", tmp_path / task / "demos")
+    train_runs(longer, cfg.runs())
+    for task, method in cfg.runs():
+        trained = load_checkpoint(tmp_path / task / method).trainer_state["step"]
+        assert trained == (4 if task == "recall" else cfg.steps), (task, method)
+    assert PROFILES["quick"].task_steps("recall") > PROFILES["quick"].task_steps("count")
+    with pytest.raises(ValueError, match=r"steps_by_task: unknown tasks \['recal'\]"):
+        run_study(StudyConfig(out=str(tmp_path / "never"), steps_by_task={"recal": 10}))
+    assert not (tmp_path / "never").exists()
+
+
 def test_every_checkpoint_of_a_training_is_kept_evenly_spaced(tmp_path):
     from recat_rl.training.checkpoint import list_checkpoints
 

@@ -146,6 +146,10 @@ class StudyConfig:
     """camera resolution"""
     steps: int = 400
     """training steps per policy"""
+    steps_by_task: dict[str, int] = dataclasses.field(default_factory=dict)
+    """training steps of every method on the tasks named (over ``steps``), e.g. ``{"recall":
+    4500}``: chosen per task on validation starts (``benchmarks/execute_horizon.py`` on the
+    policies of two trainings)"""
     batch_size: int = 2
     """episodes per training batch"""
     decoder_steps: int | None = 64
@@ -178,6 +182,15 @@ class StudyConfig:
     def runs(self) -> list[tuple[str, str]]:
         """``(task, method)`` pairs in the order they run."""
         return [(task, method) for task in self.tasks for method in self.methods]
+
+    def task_steps(self, task: str) -> int:
+        """Training steps on ``task``: ``steps_by_task[task]``, else ``steps``.
+
+        Examples:
+            >>> StudyConfig(steps=3000, steps_by_task={"recall": 4500}).task_steps("count")
+            3000
+        """
+        return self.steps_by_task.get(task, self.steps)
 
     def policy_config(self, method: str, task: str | None = None) -> PolicyConfig:
         """The method's policy (on ``task``); a short history keeps its window in seconds at
@@ -270,20 +283,20 @@ def check_trained_as_asked(run: Path, policy: PolicyConfig) -> None:
 
 def _train(cfg: StudyConfig, task: str, method: str) -> None:
     data, run = Path(cfg.out) / task / "demos", Path(cfg.out) / task / method
-    ckpt = latest_checkpoint(run)
-    if ckpt is not None and load_checkpoint(ckpt).trainer_state["step"] >= cfg.steps:
+    ckpt, steps = latest_checkpoint(run), cfg.task_steps(task)
+    if ckpt is not None and load_checkpoint(ckpt).trainer_state["step"] >= steps:
         return  # finished earlier
     train(
         ImitationConfig(
             data=str(data),
             policy=cfg.policy_config(method, task),
             train=TrainConfig(
-                steps=cfg.steps,
+                steps=steps,
                 batch_size=cfg.batch_size,
                 lr=cfg.lr,
-                warmup_steps=max(1, cfg.steps // 20),
-                log_every=max(1, cfg.steps // 20),
-                checkpoint_every=max(1, cfg.steps // cfg.checkpoints),
+                warmup_steps=max(1, steps // 20),
+                log_every=max(1, steps // 20),
+                checkpoint_every=max(1, steps // cfg.checkpoints),
                 keep_last=cfg.checkpoints + 1,  # + the last step's, when steps is no multiple
                 out_dir=str(run),
                 seed=cfg.seed,
@@ -305,13 +318,14 @@ def _timed_train(cfg: StudyConfig, task: str, method: str) -> float:
 def train_runs(cfg: StudyConfig, runs: list[tuple[str, str]]) -> dict[tuple[str, str], float]:
     """Train every ``(task, method)`` of ``runs`` on its task's demonstrations (collected
     before), ``train_workers`` at once, each in a spawned process, from one queue over all
-    tasks: the longest tasks' runs (by their demonstrations' steps) go first, so that no core
-    idles while one task's last training finishes. Returns each training's wall time. Each run
+    tasks: the longest runs (by their demonstrations' control steps times their training
+    steps) go first, so that no core idles while one task's last training finishes. Returns each training's wall time. Each run
     is seeded on its own, so where and when it ran does not change its result."""
     if cfg.train_workers < 1:
         raise ValueError(f"train_workers: expected a positive int, got {cfg.train_workers}")
     out = Path(cfg.out)
-    order = sorted(runs, key=lambda run: -_demo_steps(out / run[0] / "demos"))  # stable
+    cost = {t: _demo_steps(out / t / "demos") * cfg.task_steps(t) for t, _ in runs}
+    order = sorted(runs, key=lambda run: -cost[run[0]])  # stable
     if cfg.train_workers == 1 or len(order) == 1:
         return {(t, m): _timed_train(cfg, t, m) for t, m in order}
     with worker_pool(cfg.train_workers) as pool:
@@ -374,11 +388,10 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
     """Run the study (module docstring); returns what ``table.json`` holds."""
     for method in cfg.methods:
         cfg.policy_config(method)  # fail on an unknown method before any work
-    unknown = sorted(set(cfg.execute_by_task) - set(TASKS))
-    if unknown:
-        raise ValueError(
-            f"execute_by_task: unknown tasks {unknown}; expected some of {sorted(TASKS)}"
-        )
+    for name in ("execute_by_task", "steps_by_task"):
+        unknown = sorted(set(getattr(cfg, name)) - set(TASKS))
+        if unknown:
+            raise ValueError(f"{name}: unknown tasks {unknown}; expected some of {sorted(TASKS)}")
     for task, method in cfg.runs():  # and on a run trained with another policy
         if latest_checkpoint(Path(cfg.out) / task / method) is not None:
             run = Path(cfg.out) / task / method
@@ -473,6 +486,10 @@ PROFILES: dict[str, StudyConfig] = {
         # whole chunks on count and timer, the paper's k = 4 on recall: each task's best for
         # ReCAT on validation starts (execute_horizon.json, execute_horizon_quick.json)
         execute_by_task={"count": 16, "timer": 16},
+        # recall's episodes are the shortest (a third fewer steps than count's), so half as many
+        # steps again cost about what count's 3,000 do; 4,500 beat 3,000 on validation starts
+        # (execute_horizon_recall_*_steps.json)
+        steps_by_task={"recall": 4500},
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
     "full": StudyConfig(
@@ -526,6 +543,7 @@ INSTRUCTION_PROFILES: dict[str, StudyConfig] = {
         demos=60,
         episodes=60,
         execute_by_task={},  # k = 4, the recipe instructions.json was measured with
+        steps_by_task={},  # count and timer only
     ),
     # One GPU: the full table's recipe, fully random scenes; 30 demos and 20 rollouts per
     # instruction.
@@ -555,7 +573,7 @@ ABLATION_PROFILES: dict[str, StudyConfig] = {
     # chunk, per ablation.
     "quick": dataclasses.replace(
         PROFILES["quick"], out="runs/ablations_quick", tasks=("count",), methods=ABLATIONS,
-        steps=3000, execute_by_task={},
+        steps=3000, execute_by_task={}, steps_by_task={},
     ),
     # One GPU: the full table's recipe on the three memory tasks.
     "full": dataclasses.replace(PROFILES["full"], out="runs/ablations_full", methods=ABLATIONS),
