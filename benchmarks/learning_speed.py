@@ -26,7 +26,8 @@ The script uses only APIs both trees have (``EpisodeBatches(path, batch_size)``,
 and ``EpisodeBatches`` from where the tree has them, the nested configuration or the first
 release's flat one); a tree that has
 ``recat_rl.training.loss.ReCATLoss`` trains through it, as ``recat-rl train`` does. ``--after`` gives the training options of the "after" configuration
-(``decoder_steps``, ``batch_size``, ``lr``). The clock is the process's CPU time (``--threads``
+(``decoder_steps``, ``batch_size``, ``lr``, and ``amp``: ``"bf16"`` runs the loss's forward under
+bf16 autocast on the CPU, ``TrainConfig.amp``; the fit loss is always measured in float32). The clock is the process's CPU time (``--threads``
 threads, 1 by default): on a machine shared with other jobs it is what a quiet machine's wall
 time would be, where wall time measures the neighbours; both are recorded. The *learning-per-
 second ratio* of a method is ``T / t``: ``T`` the before run's clock at its end, ``t`` the
@@ -98,7 +99,8 @@ def _worker(args: argparse.Namespace) -> dict:
 
     result = {"package": recat_rl.__file__, "options": opts, "method": args.method}
     initial = {k: v.clone() for k, v in policy.state_dict().items()}
-    result["profile"] = _profile(policy, data, args.profile_steps, torch)
+    amp = opts.get("amp", "off")  # bf16 autocast of the loss's forward, as the trainer's
+    result["profile"] = _profile(policy, data, args.profile_steps, torch, amp == "bf16")
     policy.load_state_dict(initial)  # the curve starts from the built policy
     torch.manual_seed(args.seed)
     step_s = result["profile"]["step_s"]
@@ -116,6 +118,7 @@ def _worker(args: argparse.Namespace) -> dict:
         seed=args.seed,
         logger="none",
         device="cpu",
+        **({"amp": amp} if "amp" in opts else {}),  # a tree from before the option has none
     )
     curve = []
     clock = {"cpu": 0.0, "wall": 0.0, "mark": None, "next": 0.0}
@@ -184,8 +187,9 @@ def _episodes(storage) -> list:
     return batches
 
 
-def _profile(policy, data, n: int, torch) -> dict:
-    """Median seconds of each part of a training step (the module docstring's split)."""
+def _profile(policy, data, n: int, torch, bf16: bool = False) -> dict:
+    """Median seconds of each part of a training step (the module docstring's split), the
+    loss's forward under bf16 autocast with ``bf16``."""
     parts: dict[str, list[float]] = {}
 
     def timed(name, module):
@@ -208,7 +212,8 @@ def _profile(policy, data, n: int, torch) -> dict:
         t0 = time.process_time()
         batch = data(i, gen)
         t1 = time.process_time()
-        loss = policy.loss(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = policy.loss(batch)
         t2 = time.process_time()
         opt.zero_grad(set_to_none=True)
         loss.backward()
