@@ -151,6 +151,10 @@ def test_steps_by_task_sets_the_training_steps_of_the_tasks_it_names(study, tmp_
     assert PROFILES["quick"].task_steps("recall") > PROFILES["quick"].task_steps("count")
     with pytest.raises(ValueError, match=r"steps_by_task: unknown tasks \['recal'\]"):
         run_study(StudyConfig(out=str(tmp_path / "never"), steps_by_task={"recal": 10}))
+    with pytest.raises(ValueError, match=r"steps_by_task\['recall'\]: expected a positive int"):
+        run_study(StudyConfig(out=str(tmp_path / "never"), steps_by_task={"recall": 0}))
+    with pytest.raises(ValueError, match="decoder.execute: expected at most"):  # count's k
+        run_study(StudyConfig(out=str(tmp_path / "never"), execute_by_task={"count": 17}))
     assert not (tmp_path / "never").exists()
 
 

@@ -38,9 +38,9 @@ comparison is about (what the policy must remember, not visual generalisation ov
 tables). ``layout_seed=None`` randomises the
 whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
 15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
-the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` starting with the pot
-gripped, waiting 8 s and taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting with the sponge gripped,
-:data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes;
+the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` starting with the
+pot gripped, waiting 8 s and taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting
+with the sponge gripped, :data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes;
 ``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its window keeps
 its length in seconds.
 
@@ -319,8 +319,9 @@ def train_runs(cfg: StudyConfig, runs: list[tuple[str, str]]) -> dict[tuple[str,
     """Train every ``(task, method)`` of ``runs`` on its task's demonstrations (collected
     before), ``train_workers`` at once, each in a spawned process, from one queue over all
     tasks: the longest runs (by their demonstrations' control steps times their training
-    steps) go first, so that no core idles while one task's last training finishes. Returns each training's wall time. Each run
-    is seeded on its own, so where and when it ran does not change its result."""
+    steps) go first, so that no core idles while one task's last training finishes. Returns
+    each training's wall time. Each run is seeded on its own, so where and when it ran does not
+    change its result."""
     if cfg.train_workers < 1:
         raise ValueError(f"train_workers: expected a positive int, got {cfg.train_workers}")
     out = Path(cfg.out)
@@ -392,10 +393,13 @@ def run_study(cfg: StudyConfig) -> dict[str, Any]:
         unknown = sorted(set(getattr(cfg, name)) - set(TASKS))
         if unknown:
             raise ValueError(f"{name}: unknown tasks {unknown}; expected some of {sorted(TASKS)}")
-    for task, method in cfg.runs():  # and on a run trained with another policy
+    for task, steps in cfg.steps_by_task.items():
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps_by_task[{task!r}]: expected a positive int, got {steps!r}")
+    for task, method in cfg.runs():  # each run's k, and a run trained with another policy
+        policy = cfg.policy_config(method, task)
         if latest_checkpoint(Path(cfg.out) / task / method) is not None:
-            run = Path(cfg.out) / task / method
-            check_trained_as_asked(run, cfg.policy_config(method, task))
+            check_trained_as_asked(Path(cfg.out) / task / method, policy)
     if cfg.checkpoints < 1:
         raise ValueError(f"checkpoints: expected a positive int, got {cfg.checkpoints}")
     if cfg.threads is not None:
