@@ -490,9 +490,9 @@ PROFILES: dict[str, StudyConfig] = {
         # whole chunks on count and timer, the paper's k = 4 on recall: each task's best for
         # ReCAT on validation starts (execute_horizon.json, execute_horizon_quick.json)
         execute_by_task={"count": 16, "timer": 16},
-        # recall's episodes are the shortest (a third fewer steps than count's), so half as many
-        # steps again cost about what count's 3,000 do; 4,500 beat 3,000 on validation starts
-        # (execute_horizon_recall_*_steps.json)
+        # recall's episodes are the shortest (37 steps against count's 62), so half as many
+        # steps again see fewer frames than count's 3,000; 4,500 beat 3,000 on validation
+        # starts (execute_horizon_recall_*_steps.json)
         steps_by_task={"recall": 4500},
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
