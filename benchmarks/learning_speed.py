@@ -29,8 +29,9 @@ release's flat one); a tree that has
 ``--after`` gives the training options of the "after" configuration (``decoder_steps``,
 ``batch_size``, ``lr``, and ``amp``: ``"bf16"`` runs the loss's forward under bf16 autocast on
 the CPU, as ``TrainConfig.amp`` does; the fit loss is always measured in float32). The clock
-is the process's CPU time (``--threads`` threads, 1 by default): on a machine shared with other jobs it is what a quiet machine's wall
-time would be, where wall time measures the neighbours; both are recorded. The *learning-per-
+is the process's CPU time (``--threads`` threads, 1 by default): on a machine shared with
+other jobs it is what a quiet machine's wall time would be, where wall time measures the
+neighbours; both are recorded. The *learning-per-
 second ratio* of a method is ``T / t``: ``T`` the before run's clock at its end, ``t`` the
 clock at which the after run's fit loss first reaches the before run's final fit loss (linear
 interpolation between evaluations; ``None`` if it never does).

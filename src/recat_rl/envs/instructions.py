@@ -78,7 +78,9 @@ def starts_held(instruction: str) -> bool:
     """Whether ``instruction`` names its object as already gripped (:data:`HELD`).
 
     Examples:
-        >>> starts_held("put the pot in the gripper on the stove, wait two seconds, ..."), starts_held("put the pot on the stove")
-        (True, False)
+        >>> starts_held("put the pot in the gripper on the stove, wait two seconds, ...")
+        True
+        >>> starts_held("put the pot on the stove, wait two seconds, ...")
+        False
     """
     return HELD in instruction.lower()
