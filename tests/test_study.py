@@ -12,10 +12,11 @@ import pytest
 import torch
 
 from recat_rl.cli import main
-from recat_rl.demo import COUNT_INSTRUCTION, DEMO
+from recat_rl.demo import DEMO
 from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
 from recat_rl.study import (
     ABLATION_PROFILES,
+    COUNT_INSTRUCTION,
     EVAL_SEED,
     PROFILES,
     TIMER_INSTRUCTION,
@@ -93,16 +94,21 @@ def test_the_cpu_studies_evaluate_20_rollouts_from_random_scenes(cfg):
     assert cfg.episodes >= 20 and cfg.layout_seed is not None and cfg.layout_jitter > 0
 
 
-def test_the_demo_counts_three_scoops_and_the_quick_table_two():
-    """Three scoops in the demo: a memoryless guess at the decision then succeeds at most 4/27
-    of the time (two scoops: 1/4, above the demo's 20% target for the memoryless policy)."""
+def test_the_demo_and_the_quick_table_count_three_scoops_and_the_ablations_two():
+    """Three scoops: a memoryless guess at the decision then succeeds at most 4/27 of the time
+    (two scoops: 1/4, above the demo's 20% target for the memoryless policy). The quick
+    ablations keep the two scoops their recorded tables were measured on."""
     assert DEMO.env_options("count")["instruction"] == COUNT_INSTRUCTION
     assert "three scoops" in COUNT_INSTRUCTION and "flower" not in COUNT_INSTRUCTION
     env = CountEnv(COUNT_INSTRUCTION, render_images=False)
     assert env.count_target == 3
     env.close()
     cfg = PROFILES["quick"]
-    assert cfg.env_options("count")["instruction"] == SHORT_INSTRUCTION
+    assert cfg.env_options("count")["instruction"] == COUNT_INSTRUCTION
+    assert cfg.task_steps("count") == DEMO.steps
+    ablations = ABLATION_PROFILES["quick"]
+    assert ablations.env_options("count")["instruction"] == SHORT_INSTRUCTION
+    assert ablations.task_steps("count") == 3000
     timer = cfg.env_options("timer")["instruction"]
     assert timer == TIMER_INSTRUCTION and "eight seconds" in timer and "off the stove" in timer
     assert "the pot in the gripper" in timer

@@ -28,17 +28,9 @@ from pathlib import Path
 
 import tyro
 
-from recat_rl.envs.count import CountEnv
 from recat_rl.files import write_json_atomic
 from recat_rl.logs import machine
-from recat_rl.study import StudyConfig, run_study
-
-COUNT_INSTRUCTION = CountEnv.make_instruction(3, flower=False)
-"""the demo's task: three scoops, then the scoop put down. A policy that cannot tell its
-decisions over the pot apart and scoops again with probability ``p`` ends after exactly N
-scoops with probability ``p^(N-1) (1 - p)``: at most 1/4 for two scoops, at most 4/27 (14.8%,
-at ``p = 2/3``) for three. With two, the memoryless policy's ceiling lay above the demo's 20%
-target for it (it reached 15-40% over three seeds); with three, a guess cannot reach it."""
+from recat_rl.study import COUNT_INSTRUCTION, StudyConfig, run_study
 
 DEMO = StudyConfig(
     out="runs/demo",

@@ -98,6 +98,14 @@ on rollouts from ``VALIDATION_SEED + i``, apart from the demonstrations and from
 evaluation's seeds (``benchmarks/execute_horizon.py``)"""
 REFERENCE_HZ = 15.0
 """the control rate at which the methods' step counts (``history_stride``) are given"""
+COUNT_INSTRUCTION = CountEnv.make_instruction(3, flower=False)
+"""the CPU studies' count (the demo's and the quick table's): three scoops, then the scoop put
+down. A policy that cannot tell its decisions over the pot apart and scoops again with
+probability ``p`` ends after exactly N scoops with probability ``p^(N-1) (1 - p)``: at most 1/4
+for two scoops, at most 4/27 (14.8%, at ``p = 2/3``) for three. With two, the memoryless
+policy's ceiling lay above the demo's 20% target for it (it reached 15-40% over three seeds)
+and the short history reached 45% in one quick table (``table_seed1.json``); with three, a
+guess cannot reach either target."""
 TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True, held=True)
 """the CPU studies' timer: the episode starts with the pot gripped where it rests; a wait of
 8 s, longer than the short-history baseline's window (8 frames 1/3 s apart at 5 Hz, 4.2 s), as
@@ -490,10 +498,16 @@ PROFILES: dict[str, StudyConfig] = {
         # whole chunks on count and timer, the paper's k = 4 on recall: each task's best for
         # ReCAT on validation starts (execute_horizon.json, execute_horizon_quick.json)
         execute_by_task={"count": 16, "timer": 16},
-        # recall's episodes are the shortest (37 steps against count's 62), so half as many
-        # steps again see fewer frames than count's 3,000; 4,500 beat 3,000 on validation
+        instructions={
+            "count": (COUNT_INSTRUCTION,),
+            "timer": (TIMER_INSTRUCTION,),
+            "recall": (RECALL_INSTRUCTION,),
+        },
+        # count's three scoops at the demo's 4,000 steps (3,000 left ReCAT short of 80% on
+        # them); recall's episodes are the shortest (37 steps against two scoops' 62), so half
+        # as many steps again see fewer frames than count's; 4,500 beat 3,000 on validation
         # starts (execute_horizon_recall_*_steps.json)
-        steps_by_task={"recall": 4500},
+        steps_by_task={"count": 4000, "recall": 4500},
     ),
     # One GPU: every baseline at the small preset, fully random scenes, the paper's 20 rollouts.
     "full": StudyConfig(
@@ -572,12 +586,13 @@ ABLATIONS = (
 parameters, the state size (the tiny preset's is 16) and the depth (2 blocks instead of 6).
 The memoryless floor is the demo's and the table's ``no_memory``."""
 ABLATION_PROFILES: dict[str, StudyConfig] = {
-    # 2 CPU cores: the quick table's recipe on count (two scoops, 40 demos, 3,000 steps, 20
-    # rollouts; the demo's until it moved to three scoops) at the paper's k = 4 actions per
-    # chunk, per ablation.
+    # 2 CPU cores: the quick table's recipe on count with two scoops (40 demos, 3,000 steps,
+    # 20 rollouts; the demo's and the table's until they moved to three scoops) at the paper's
+    # k = 4 actions per chunk, per ablation.
     "quick": dataclasses.replace(
         PROFILES["quick"], out="runs/ablations_quick", tasks=("count",), methods=ABLATIONS,
-        steps=3000, execute_by_task={}, steps_by_task={},
+        instructions={"count": (SHORT_INSTRUCTION,)}, steps=3000, execute_by_task={},
+        steps_by_task={},
     ),
     # One GPU: the full table's recipe on the three memory tasks.
     "full": dataclasses.replace(PROFILES["full"], out="runs/ablations_full", methods=ABLATIONS),
