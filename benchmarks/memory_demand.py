@@ -12,8 +12,8 @@ differ in speed, and a window of consecutive frames can tell them apart by that 
 learned policy cannot use (speed is not tied to the count); with ``timing="fixed"``
 (``timing_noise=0``, every duration nominal) only what the window reaches back to can.
 
-Per task, at the quick table's rate (``StudyConfig``'s 5 Hz, 32 px, the study's count and timer
-instructions) and at the tasks' own 15 Hz, three windows: one frame (the memoryless policy), the
+Per task, at the quick table's rate (5 Hz, 32 px, the quick table's instructions: three scoops,
+the held 8 s wait, the held sponge) and at the tasks' own 15 Hz, three windows: one frame (the memoryless policy), the
 short-history baseline's (8 frames, stride 10 at 15 Hz, 3 at 5 Hz: its window kept in seconds,
 as :meth:`~recat_rl.study.StudyConfig.policy_config` does), and a stride of 1. Scenes: the
 nominal scene of reset seeds 0, 1, 2 (no jitter; with fixed timing seed 0 alone, as the seeds then
@@ -36,7 +36,7 @@ from recat_rl.envs.count import CountEnv
 from recat_rl.envs.probes import HistoryLookupPolicy, expert_trajectory
 from recat_rl.envs.recall import RecallEnv
 from recat_rl.envs.timer import TimerEnv
-from recat_rl.study import REFERENCE_HZ, StudyConfig
+from recat_rl.study import PROFILES, REFERENCE_HZ, StudyConfig
 
 PLATE = (0.5, -0.15)
 STARTS = ((0.42, 0.15), (0.6, 0.2))
@@ -57,7 +57,7 @@ def scenes(task: str) -> list[dict]:
     """The reset options of the demonstrations, each also replayed (module docstring)."""
     if task == "recall":
         return [{"start_xy": s, "plate_xy": PLATE} for s in STARTS]
-    instructions = StudyConfig().instructions
+    instructions = PROFILES["quick"].instructions
     return [{"instruction": instructions[task][0]} if task in instructions else {}]
 
 
@@ -105,7 +105,7 @@ def main() -> None:
     p.add_argument("--name", default="memory_demand")
     args = p.parse_args()
     start, rows = time.perf_counter(), []
-    study_hz = StudyConfig().control_hz
+    study_hz = PROFILES["quick"].control_hz
     for hz in (study_hz, REFERENCE_HZ):
         for task in ("count", "timer", "recall"):
             rows += run(task, hz, list(range(args.seeds)), 0.15)
@@ -114,7 +114,7 @@ def main() -> None:
         args.name,
         {
             "command": "python benchmarks/memory_demand.py",
-            "instructions": StudyConfig().instructions,
+            "instructions": PROFILES["quick"].instructions,
             "recall_starts": STARTS,
             "recall_plate": PLATE,
             "rows": rows,

@@ -1,20 +1,21 @@
 """How much history the quick table's tasks ask for, at its 5 Hz: lookups over windows of frames.
 
 A lookup over the short-history baseline's window (8 frames, 3 steps apart at 5 Hz) has what
-count's and recall's decisions need, so at this rate those two tasks do not test memory against
-that baseline; the timer's 8 s wait is longer than the window, and no lookup within it times
-the take-off (``benchmarks/memory_demand.py`` writes the same comparison at 5 and 15 Hz).
+two scoops' and recall's decisions need, so at this rate those two do not test memory against
+that baseline; the quick table's three scoops and the timer's 8 s wait are longer than the
+window, and no lookup within it ends either with the experts' timing fixed
+(``benchmarks/memory_demand.py`` writes the same comparison at 5 and 15 Hz).
 """
 
 import pytest
 
-from recat_rl.envs.count import CountEnv
+from recat_rl.envs.count import SHORT_INSTRUCTION, CountEnv
 from recat_rl.envs.probes import HistoryLookupPolicy, MemorylessPolicy, expert_trajectory
 from recat_rl.envs.recall import RecallEnv
 from recat_rl.envs.timer import TimerEnv
-from recat_rl.study import StudyConfig
+from recat_rl.study import COUNT_INSTRUCTION, PROFILES
 
-STUDY = StudyConfig()
+STUDY = PROFILES["quick"]
 SHORT = STUDY.policy_config("short_history").memory
 PLATE, STARTS = (0.5, -0.15), ((0.42, 0.15), (0.6, 0.2))
 
@@ -33,16 +34,19 @@ def test_the_study_short_history_spans_4_2_seconds():
     assert (SHORT.history_window, SHORT.history_stride, STUDY.control_hz) == (8, 3, 5.0)
 
 
-def test_a_lookup_over_the_short_history_window_counts_two_scoops():
+def test_a_lookup_over_the_short_history_window_counts_two_scoops_not_three():
+    """With the experts' timing fixed only what the window reaches back to tells the decisions
+    over the pot apart: it does for two scoops, not for three."""
     env = make(CountEnv)
-    options = {"instruction": STUDY.instructions["count"][0]}
-    demo = expert_trajectory(env, 0, options=options)
-    steps = len(demo.actions) + 30
-    memoryless = MemorylessPolicy([demo]).rollout(env, 0, options, steps)[-1]
-    short = short_history([demo]).rollout(env, 0, options, steps)[-1]
+    for instruction, target in ((SHORT_INSTRUCTION, 2), (COUNT_INSTRUCTION, 3)):
+        options = {"instruction": instruction}
+        demo = expert_trajectory(env, 0, options=options, timing_noise=0.0)
+        steps = len(demo.actions) + 30
+        memoryless = MemorylessPolicy([demo]).rollout(env, 0, options, steps)[-1]
+        short = short_history([demo]).rollout(env, 0, options, steps)[-1]
+        assert not memoryless["success"] and memoryless["scoops"] > target
+        assert short["success"] == (target == 2), (target, short["scoops"])
     env.close()
-    assert not memoryless["success"] and memoryless["scoops"] > 2
-    assert short["success"] and short["scoops"] == 2
 
 
 def test_a_lookup_over_the_short_history_window_returns_the_sponge():

@@ -3,9 +3,9 @@
 The study of :mod:`recat_rl.study` with two methods on one task:
 
 1. collect ``demos`` expert demonstrations of ``count`` (``recat-rl collect``), three scoops
-   then the scoop put down (:data:`COUNT_INSTRUCTION`), at 5 Hz, each from its own scene (a
-   nominal layout with up to 3 cm of jitter per object and on the arm's start, drawn from the
-   episode's seed);
+   then the scoop put down (:data:`~recat_rl.study.COUNT_INSTRUCTION`, the quick table's
+   count too), at 5 Hz, each from its own scene (a nominal layout with up to 3 cm of jitter per
+   object and on the arm's start, drawn from the episode's seed);
 2. train the ReCAT policy and the same policy without memory (``recat-rl train``);
 3. evaluate both on ``episodes`` held-out starts (``recat-rl eval``: reset seeds from 10_000
    on; the demonstrations use seeds from 0, so no rollout starts where a demonstration did),
