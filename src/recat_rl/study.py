@@ -38,7 +38,8 @@ comparison is about (what the policy must remember, not visual generalisation ov
 tables). ``layout_seed=None`` randomises the
 whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
 15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
-the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`; ``timer`` starting with the
+the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`, three scoops in the demo and
+the quick table, :data:`COUNT_INSTRUCTION`; ``timer`` starting with the
 pot gripped, waiting 8 s and taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting
 with the sponge gripped, :data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes;
 ``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its window keeps
@@ -103,9 +104,11 @@ COUNT_INSTRUCTION = CountEnv.make_instruction(3, flower=False)
 down. A policy that cannot tell its decisions over the pot apart and scoops again with
 probability ``p`` ends after exactly N scoops with probability ``p^(N-1) (1 - p)``: at most 1/4
 for two scoops, at most 4/27 (14.8%, at ``p = 2/3``) for three. With two, the memoryless
-policy's ceiling lay above the demo's 20% target for it (it reached 15-40% over three seeds)
-and the short history reached 45% in one quick table (``table_seed1.json``); with three, a
-guess cannot reach either target."""
+policy's ceiling lay above the demo's 20% target for it (it reached 15-40% over three seeds),
+and the short history's 4.2 s window held the count (``benchmarks/memory_demand.py``; it
+reached 45% in one quick table, ``table_seed1.json``); with three, a guess stays under both
+targets (20% and 30%), and a lookup over that window no longer counts them with the experts'
+timing fixed."""
 TIMER_INSTRUCTION = TimerEnv.make_instruction(8, take_off=True, held=True)
 """the CPU studies' timer: the episode starts with the pot gripped where it rests; a wait of
 8 s, longer than the short-history baseline's window (8 frames 1/3 s apart at 5 Hz, 4.2 s), as
