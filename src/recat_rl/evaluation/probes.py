@@ -122,7 +122,9 @@ TARGETS: dict[str, dict[str, Target]] = {
             lambda s, cue: float(s["wait_s"]) if _waiting(s) else None,
             "seconds since the wait started (while waiting)",
         ),
-        "stage": Target("discrete", _timer_stage, "0 pot, 1 wait, 2 pepper, 3 pepper in pot"),
+        "stage": Target(
+            "discrete", _timer_stage, "0 pot, 1 wait, 2 wait left, 3 pepper in pot or pot off"
+        ),
     },
     "recall": {
         "recall": Target("continuous", _cue, "the cue's start position [x, y] (m)"),
