@@ -15,10 +15,9 @@ learned policy cannot use (speed is not tied to the count); with ``timing="fixed
 Per task, at the quick table's rate (5 Hz, 32 px, the quick table's instructions: three scoops,
 the held 8 s wait, the held sponge) and at the tasks' own 15 Hz, three windows: one frame (the
 memoryless policy), the short-history baseline's (8 frames, stride 10 at 15 Hz, 3 at 5 Hz: its
-window kept in seconds, as :meth:`~recat_rl.study.StudyConfig.policy_config` does), and a
-stride of 1. Scenes: the
-nominal scene of reset seeds 0, 1, 2 (no jitter; with fixed timing seed 0 alone, as the seeds then
-give the same episode), a demonstration and a rollout from each; for
+window kept in seconds, as :meth:`~recat_rl.study.StudyConfig.policy_config` does), and a stride
+of 1. Scenes: the nominal scene of reset seeds 0, 1, 2 (no jitter; with fixed timing seed 0
+alone, as the seeds then give the same episode), a demonstration and a rollout from each; for
 recall the demonstrations of two start positions with the same plate, both replayed (the
 lookup's first match is the first start's, so the second start is the test).
 

@@ -2,9 +2,9 @@
 
 A lookup over the short-history baseline's window (8 frames, 3 steps apart at 5 Hz) has what
 two scoops' and recall's decisions need, so at this rate those two do not test memory against
-that baseline; the quick table's three scoops and the timer's 8 s wait are longer than the
-window, and no lookup within it ends either with the experts' timing fixed
-(``benchmarks/memory_demand.py`` writes the same comparison at 5 and 15 Hz).
+that baseline. The quick table's three scoops and the timer's 8 s wait ask for more than the
+window: with the experts' timing fixed, a lookup within it counts neither three scoops nor
+times the take-off (``benchmarks/memory_demand.py`` writes the same comparison at 5 and 15 Hz).
 """
 
 import pytest

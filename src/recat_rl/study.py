@@ -29,21 +29,20 @@ wall time adds up over invocations: ``<out>/wall_s.json`` holds the seconds spen
 (rewritten after every stage), so ``table.json``'s ``wall_time.total_s`` of a resumed or
 re-run study is the whole study's, and ``this_invocation_s`` the last call's.
 
-``layout_seed`` (default 0) gives each task a nominal scene and ``layout_jitter`` (default
-3 cm) a narrow distribution around it (see :class:`~recat_rl.envs.base.PandaTaskEnv`): every
-reset seed moves each object and the arm's start by up to 3 cm, and the memory cue (recall's
-start) takes one of ``cue_slots`` (default 3) places, so that every evaluation rollout starts
-from a state no demonstration started from and a small CPU budget is still spent on what the
-comparison is about (what the policy must remember, not visual generalisation over whole
-tables). ``layout_seed=None`` randomises the
-whole scene, the paper's protocol. ``control_hz`` (default 5 Hz: a third of the actions of the
-15 Hz default, each held three times as long) and ``instructions`` (default: ``count`` without
-the flower stage, :data:`~recat_rl.envs.count.SHORT_INSTRUCTION`, three scoops in the demo and
-the quick table, :data:`COUNT_INSTRUCTION`; ``timer`` starting with the
-pot gripped, waiting 8 s and taking the pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting
-with the sponge gripped, :data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes;
-``short_history``'s stride is given at 15 Hz and rescaled to ``control_hz`` so its window keeps
-its length in seconds.
+``layout_seed`` (default 0) gives each task a nominal scene and ``layout_jitter`` (default 3 cm)
+a narrow distribution around it (see :class:`~recat_rl.envs.base.PandaTaskEnv`): every reset
+seed moves each object and the arm's start by up to 3 cm, and the memory cue (recall's start)
+takes one of ``cue_slots`` (default 3) places, so that every evaluation rollout starts from a
+state no demonstration started from and a small CPU budget is still spent on what the comparison
+is about (what the policy must remember, not visual generalisation over whole tables).
+``layout_seed=None`` randomises the whole scene, the paper's protocol. ``control_hz`` (default
+5 Hz: a third of the actions of the 15 Hz default, each held three times as long) and
+``instructions`` (default: ``count`` without the flower stage,
+:data:`~recat_rl.envs.count.SHORT_INSTRUCTION`, three scoops in the demo and the quick table,
+:data:`COUNT_INSTRUCTION`; ``timer`` starting with the pot gripped, waiting 8 s and taking the
+pot off, :data:`TIMER_INSTRUCTION`; ``recall`` starting with the sponge gripped,
+:data:`RECALL_INSTRUCTION`) are the CPU demo's shorter episodes; ``short_history``'s stride is
+given at 15 Hz and rescaled to ``control_hz`` so its window keeps its length in seconds.
 
 Examples:
     >>> cfg = StudyConfig(tasks=("count",), methods=("recat", "no_memory"))
