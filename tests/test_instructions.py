@@ -17,7 +17,7 @@ from recat_rl.envs.count import CountEnv
 from recat_rl.envs.probes import expert_trajectory
 from recat_rl.envs.timer import TimerEnv
 from recat_rl.evaluation import ExpertPolicy, evaluate
-from recat_rl.study import COUNT_TIMES, INSTRUCTION_PROFILES, WAIT_SECONDS
+from recat_rl.study import COUNT_TIMES, INSTRUCTION_PROFILES, PROFILES, WAIT_SECONDS
 
 QUICK = INSTRUCTION_PROFILES["quick"]
 COUNTS = QUICK.episode_instructions("count")  # one, two, three scoops; no flower
@@ -41,6 +41,27 @@ def test_the_profiles_name_each_quantity_and_evaluate_20_rollouts_of_each():
             assert parsed == list(values)
             assert cfg.episodes >= 20 * len(cycle)
     assert INSTRUCTION_PROFILES["full"].layout_seed is None  # fully random scenes
+
+
+@pytest.mark.parametrize("profile", ["quick", "full"])
+def test_every_wait_outlasts_the_short_history_window(profile):
+    """A wait inside the short history's window (its frames span ``(window - 1) * stride``
+    control steps) could be timed from those frames alone, without a memory."""
+    cfg = INSTRUCTION_PROFILES[profile]
+    memory = cfg.policy_config("short_history", "timer").memory
+    span_s = (memory.history_window - 1) * memory.history_stride / cfg.control_hz
+    assert 4 < span_s < min(WAIT_SECONDS)
+
+
+def test_the_quick_study_takes_the_quick_tables_timer_and_recipe():
+    table = PROFILES["quick"]
+    for text in QUICK.episode_instructions("timer"):
+        env = TimerEnv.__new__(TimerEnv)
+        env.parse_instruction(text)
+        assert env.take_off and env.start_held  # the pot gripped, taken off after the wait
+    for task in ("count", "timer"):
+        assert QUICK.task_steps(task) == table.task_steps(task)
+        assert QUICK.policy_config("recat", task) == table.policy_config("recat", task)
 
 
 @pytest.mark.parametrize("profile", ["quick", "full"])
@@ -183,8 +204,19 @@ def test_bench_instructions_runs_end_to_end(tmp_path, monkeypatch):
     """A tiny config of the quick profile: 3 demos and 3 rollouts (one per instruction) per
     task, 2 training steps per method; writes benchmarks/results/instructions.{json,md,png}."""
     monkeypatch.chdir(tmp_path)
-    tiny = ["--demos", "3", "--steps", "2", "--batch-size", "1", "--episodes", "3"]
-    tiny += ["--num-envs", "1", "--max-steps", "4", "--image-size", "16", "--train-workers", "1"]
+    tiny = ["--demos", "3", "--steps", "2", "--steps-by-task.count", "2", "--batch-size", "1"]
+    tiny += [
+        "--episodes",
+        "3",
+        "--num-envs",
+        "1",
+        "--max-steps",
+        "4",
+        "--image-size",
+        "16",
+        "--train-workers",
+        "1",
+    ]
     assert main(["bench", "instructions", "--quick", "--out", "run", *tiny]) == 0
     result = json.loads(Path("benchmarks/results/instructions.json").read_text())
     assert result["profile"] == "quick"

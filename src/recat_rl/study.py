@@ -53,7 +53,7 @@ Examples:
     >>> cfg.policy_config("short_history").memory.history_stride
     3
     >>> INSTRUCTION_PROFILES["full"].episode_instructions("timer")[0]
-    'put the pot on the stove, wait two seconds, then put the pepper in the pot'
+    'put the pot on the stove, wait six seconds, then put the pepper in the pot'
 """
 
 from __future__ import annotations
@@ -533,15 +533,21 @@ PROFILES: dict[str, StudyConfig] = {
 
 COUNT_TIMES = (1, 2, 3)
 """the counts that the ``instructions`` study names: scoop once, twice, three times"""
-WAIT_SECONDS = (2, 3, 4)
-"""the waits (s) that the ``instructions`` study names"""
+WAIT_SECONDS = (6, 8, 10)
+"""the waits (s) that the ``instructions`` study names: each longer than the short history's
+window (8 frames at stride 10 at 15 Hz, 4.7 s; at stride 3 at the quick profile's 5 Hz, 4.2 s),
+so that timing them needs a memory; waits of 2-4 s would lie inside it"""
 
 
-def _instruction_profile(base: StudyConfig, out: str, flower: bool, **changes) -> StudyConfig:
-    """``base`` on count and timer, each with the instructions that set its quantity."""
+def _instruction_profile(
+    base: StudyConfig, out: str, flower: bool, timer: dict[str, bool], **changes
+) -> StudyConfig:
+    """``base`` on count and timer, each with the instructions that set its quantity
+    (``timer``: the variant, :meth:`~recat_rl.envs.timer.TimerEnv.make_instruction`'s
+    ``take_off`` / ``held``)."""
     instructions = {
         "count": tuple(CountEnv.make_instruction(n, flower=flower) for n in COUNT_TIMES),
-        "timer": tuple(TimerEnv.make_instruction(t) for t in WAIT_SECONDS),
+        "timer": tuple(TimerEnv.make_instruction(t, **timer) for t in WAIT_SECONDS),
     }
     return dataclasses.replace(
         base,
@@ -554,21 +560,20 @@ def _instruction_profile(base: StudyConfig, out: str, flower: bool, **changes) -
 
 
 INSTRUCTION_PROFILES: dict[str, StudyConfig] = {
-    # 2 CPU cores: the quick table's recipe and scenes, no flower; 20 demos and 20 rollouts
-    # per instruction.
+    # 2 CPU cores: the quick table's recipe, scenes and timer (the pot gripped at the start,
+    # taken off after the wait), no flower; 20 demos and 20 rollouts per instruction.
     "quick": _instruction_profile(
         PROFILES["quick"],
         "runs/instructions_quick",
         False,
+        {"take_off": True, "held": True},
         demos=60,
         episodes=60,
-        execute_by_task={},  # k = 4, the recipe instructions.json was measured with
-        steps_by_task={},  # count and timer only
     ),
-    # One GPU: the full table's recipe, fully random scenes; 30 demos and 20 rollouts per
-    # instruction.
+    # One GPU: the full table's recipe and timer (the pepper added after the wait), fully
+    # random scenes; 30 demos and 20 rollouts per instruction.
     "full": _instruction_profile(
-        PROFILES["full"], "runs/instructions_full", True, demos=90, episodes=60
+        PROFILES["full"], "runs/instructions_full", True, {}, demos=90, episodes=60
     ),
 }
 
@@ -665,10 +670,10 @@ def bench(argv: list[str] | None = None) -> int:
 def bench_instructions(argv: list[str] | None = None) -> int:
     """``recat-rl bench instructions [--quick]``: instructions that set the quantity. One policy
     per method (recat, no_memory, short_history) learns count with "scoop once / twice / three
-    times" and one timer with waits of 2, 3 and 4 s; success and the stage table per
-    instruction and overall, with Wilson intervals (profile ``full`` unless ``--quick``, see
-    :data:`INSTRUCTION_PROFILES`), recorded to ``benchmarks/results/instructions.json`` and
-    ``instructions.md``."""
+    times" and one timer with waits of 6, 8 and 10 s (:data:`WAIT_SECONDS`); success and the
+    stage table per instruction and overall, with Wilson intervals (profile ``full`` unless
+    ``--quick``, see :data:`INSTRUCTION_PROFILES`), recorded to
+    ``benchmarks/results/instructions.json`` and ``instructions.md``."""
     return _bench(argv, "instructions", INSTRUCTION_PROFILES, bench_instructions.__doc__)
 
 
