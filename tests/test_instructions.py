@@ -204,19 +204,9 @@ def test_bench_instructions_runs_end_to_end(tmp_path, monkeypatch):
     """A tiny config of the quick profile: 3 demos and 3 rollouts (one per instruction) per
     task, 2 training steps per method; writes benchmarks/results/instructions.{json,md,png}."""
     monkeypatch.chdir(tmp_path)
-    tiny = ["--demos", "3", "--steps", "2", "--steps-by-task.count", "2", "--batch-size", "1"]
-    tiny += [
-        "--episodes",
-        "3",
-        "--num-envs",
-        "1",
-        "--max-steps",
-        "4",
-        "--image-size",
-        "16",
-        "--train-workers",
-        "1",
-    ]
+    tiny = ["--demos", "3", "--episodes", "3", "--steps", "2", "--steps-by-task.count", "2"]
+    tiny += ["--batch-size", "1", "--num-envs", "1", "--max-steps", "4", "--image-size", "16"]
+    tiny += ["--train-workers", "1"]
     assert main(["bench", "instructions", "--quick", "--out", "run", *tiny]) == 0
     result = json.loads(Path("benchmarks/results/instructions.json").read_text())
     assert result["profile"] == "quick"
